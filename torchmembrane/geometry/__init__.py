@@ -1,0 +1,1 @@
+"""Geometry of box-spline membranes: spline, quadrature, basis and surface quantities."""

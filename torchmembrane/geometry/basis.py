@@ -1,0 +1,192 @@
+"""The control grid and the fixed basis matrices that map control points to the surface.
+
+Control grid (paper section 3.2): n1 x n2 parameter points with h_i = L_i / (n_i - 1),
+box-spline centres at (j1 h1, j2 h2) for j1 = 0 .. n1 - 1 and j2 = -1 .. n2.  The
+periodic identification x((n1 - 1) h1, j2) = x(0, j2) + (x_max, 0, 0) leaves
+(n1 - 1) x (n2 + 2) free control points X.
+
+How the shift enters.  Write X_j = Y_j + (j1 h1, 0, 0).  Because the box splines
+reproduce linear functions and L1 = x_max, the shifted identification of X is the
+plain periodic identification of Y, and
+
+    r(s) = (s1, 0, 0) + sum_j Y_j M(s / h - j),        Y periodic in j1 with period n1 - 1.
+
+So every basis matrix acts on Y = X - offset, and the affine part (s1, 0, 0) is
+added to the value (and e_x to the s1-derivative).
+
+Shape legend: C = (n1 - 1)(n2 + 2) control points, N quadrature points,
+P points per triangle, E_c = (n1 - 1)(n2 - 1) cells (2 E_c triangles), 6 quantities
+(value, d1, d2, d11, d12, d22 with respect to s).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import torch
+
+from . import boxspline
+from .quadrature import Quadrature, local_points
+
+#: the smallest valid grid: two distinct control columns per period, one row of cells
+MIN_N1, MIN_N2 = 3, 2
+
+
+@dataclasses.dataclass(frozen=True)
+class ControlGrid:
+    """The parameter grid of a membrane (lengths in nm).
+
+    Attributes:
+        n1, n2: parameter points in s1 (periodic) and s2.
+        x_max: period in x, equal to L1.
+        L2: parameter length in s2.
+    """
+
+    n1: int
+    n2: int
+    x_max: float
+    L2: float
+
+    def __post_init__(self):
+        for name, value, low in (("n1", self.n1, MIN_N1), ("n2", self.n2, MIN_N2)):
+            if not isinstance(value, (int, np.integer)) or isinstance(value, bool):
+                raise TypeError(f"{name} must be an integer, got {type(value).__name__}")
+            if value < low:
+                raise ValueError(f"{name} must be >= {low} (the smallest valid grid), got {value}")
+        for name, value in (("x_max", self.x_max), ("L2", self.L2)):
+            if not isinstance(value, (int, float, np.floating, np.integer)) or isinstance(value, bool):
+                raise TypeError(f"{name} must be a number in nm, got {type(value).__name__}")
+            if not math.isfinite(value) or value <= 0:
+                raise ValueError(f"{name} must be a positive finite length in nm, got {value}")
+
+    @property
+    def L1(self) -> float:
+        return float(self.x_max)
+
+    @property
+    def h1(self) -> float:
+        return self.x_max / (self.n1 - 1)
+
+    @property
+    def h2(self) -> float:
+        return self.L2 / (self.n2 - 1)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(columns, rows) of free control points: (n1 - 1, n2 + 2)."""
+        return (self.n1 - 1, self.n2 + 2)
+
+    @property
+    def num_control(self) -> int:
+        return self.shape[0] * self.shape[1]
+
+    @property
+    def num_cells(self) -> int:
+        return (self.n1 - 1) * (self.n2 - 1)
+
+    def offset(self) -> np.ndarray:
+        """(n1 - 1, n2 + 2, 3) the affine part (j1 h1, 0, 0) with X = Y + offset."""
+        out = np.zeros(self.shape + (3,))
+        out[:, :, 0] = np.arange(self.shape[0])[:, None] * self.h1
+        return out
+
+    def flat_control_points(self) -> np.ndarray:
+        """(n1 - 1, n2 + 2, 3) control points of the flat sheet r(s) = (s1, s2, 0)."""
+        out = self.offset()
+        out[:, :, 1] = (np.arange(self.shape[1]) - 1)[None, :] * self.h2
+        return out
+
+
+def _scales(grid: ControlGrid) -> np.ndarray:
+    """Chain-rule factors (6,) from lattice derivatives to derivatives with respect to s."""
+    h1, h2 = grid.h1, grid.h2
+    return np.array([1.0, 1 / h1, 1 / h2, 1 / h1**2, 1 / (h1 * h2), 1 / h2**2])
+
+
+def control_index(grid: ControlGrid, i: np.ndarray, j: np.ndarray, orientation: np.ndarray) -> np.ndarray:
+    """Flat control indices (..., 12) of the box splines acting on triangles of cells (i, j)."""
+    table = np.stack([boxspline.offsets(0), boxspline.offsets(1)])  # (2, 12, 2)
+    off = table[orientation]  # (..., 12, 2)
+    col = np.mod(i[..., None] + off[..., 0], grid.shape[0])
+    row = j[..., None] + off[..., 1] + 1  # rows j2 = -1 .. n2 are stored as 0 .. n2 + 1
+    return col * grid.shape[1] + row
+
+
+@dataclasses.dataclass(frozen=True)
+class ElementBasis:
+    """Basis of a quadrature rule on every triangle of a grid (identical per orientation).
+
+    Attributes:
+        index: (2, E_c, 12) flat control indices of each triangle's box splines.
+        phi: (2, 6, P, 12) basis quantities at the rule's points, derivatives in s.
+        params: (N, 2) parameter coordinates s of the points, N = 2 E_c P,
+            ordered (orientation, point, cell).
+        param_weights: (N,) parameter-space quadrature weights (sum = L1 L2).
+    """
+
+    index: np.ndarray
+    phi: np.ndarray
+    params: np.ndarray
+    param_weights: np.ndarray
+
+
+def element_basis(grid: ControlGrid, rule: Quadrature) -> ElementBasis:
+    """Assemble the per-orientation basis of ``rule`` on ``grid`` (numpy, float64)."""
+    ci, cj = np.meshgrid(np.arange(grid.n1 - 1), np.arange(grid.n2 - 1), indexing="ij")
+    ci, cj = ci.reshape(-1), cj.reshape(-1)  # (E_c,)
+    scale = _scales(grid)[:, None, None]
+    index, phi, params = [], [], []
+    for o in (0, 1):
+        loc = local_points(rule, o)  # (P, 2)
+        vals = boxspline.local_basis(torch.from_numpy(loc[:, 0]), torch.from_numpy(loc[:, 1]), o)  # (P, 6, 12)
+        phi.append(vals.numpy().transpose(1, 0, 2) * scale)  # (6, P, 12)
+        index.append(control_index(grid, ci, cj, np.full(ci.shape, o)))
+        s1 = (ci[None, :] + loc[:, 0:1]) * grid.h1  # (P, E_c)
+        s2 = (cj[None, :] + loc[:, 1:2]) * grid.h2
+        params.append(np.stack([s1, s2], axis=-1).reshape(-1, 2))
+    area = grid.h1 * grid.h2 / 2
+    weights = np.tile(np.repeat(rule.weights * area, grid.num_cells), 2)
+    return ElementBasis(np.stack(index), np.stack(phi), np.concatenate(params), weights)
+
+
+def point_basis(grid: ControlGrid, s: np.ndarray):
+    """Basis at arbitrary parameter points.
+
+    s1 is wrapped into the period; s2 must lie in [0, L2] (points on the ends belong to
+    the first and last cell row).
+
+    Args:
+        s: (M, 2) parameter coordinates in nm.
+
+    Returns:
+        index (M, 12) flat control indices and phi (6, M, 12) basis quantities in s.
+    """
+    s = np.asarray(s, dtype=np.float64)
+    u = np.mod(s[:, 0] / grid.h1, grid.n1 - 1)
+    v = s[:, 1] / grid.h2
+    i = np.clip(np.floor(u), 0, grid.n1 - 2)
+    j = np.clip(np.floor(v), 0, grid.n2 - 2)
+    a, b = u - i, v - j
+    orientation = (b > a).astype(np.int64)
+    vals = boxspline.local_basis(torch.from_numpy(a), torch.from_numpy(b), torch.from_numpy(orientation))
+    phi = vals.numpy().transpose(1, 0, 2) * _scales(grid)[:, None, None]
+    return control_index(grid, i.astype(np.int64), j.astype(np.int64), orientation), phi
+
+
+def sparse_rows(index: np.ndarray, phi: np.ndarray, num_control: int):
+    """COO pieces (rows, cols, vals) of the stacked (6 M, C) matrix for ``point_basis`` output."""
+    m = index.shape[0]
+    rows = (np.arange(6)[:, None, None] * m + np.arange(m)[None, :, None]) + np.zeros_like(index)[None]
+    cols = np.broadcast_to(index[None], phi.shape)
+    return rows.reshape(-1), cols.reshape(-1), phi.reshape(-1)
+
+
+def element_to_point_arrays(basis: ElementBasis):
+    """(index (N, 12), phi (6, N, 12)) of an element basis, in its point order."""
+    idx, phi = basis.index, basis.phi  # (2, E, 12), (2, 6, P, 12)
+    _, e, _ = idx.shape
+    p = phi.shape[2]
+    index = np.broadcast_to(idx[:, None], (2, p, e, 12)).reshape(-1, 12)
+    values = np.broadcast_to(phi[:, :, :, None], (2, 6, p, e, 12)).transpose(1, 0, 2, 3, 4).reshape(6, -1, 12)
+    return index, values

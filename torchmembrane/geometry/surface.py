@@ -1,0 +1,124 @@
+"""Surface quantities of a parametrized membrane at a set of parameter points.
+
+Conventions (lengths in nm):
+    normal       n = (r_1 x r_2) / |r_1 x r_2|, the unit normal pointing out of the cell.
+                 Shapes are built so that the cell lies on the side of -n (for the
+                 lamellipodial hairpin the profile turns towards -z).
+    metric       a_ij = r_i . r_j; area element sqrt(a) = |r_1 x r_2| (pointwise,
+                 dimensionless: d sigma = sqrt(a) ds1 ds2).
+    2nd form     b_ij = r_ij . n.
+    curvature    principal curvatures are the eigenvalues of -a^{-1} b, positive where the
+                 surface bends away from the outward normal (a sphere of radius R seen
+                 from outside has k1 = k2 = 1/R).  H = (k1 + k2)/2 = -tr(a^{-1} b)/2,
+                 K = k1 k2 = det b / det a, and k1 <= k2.  Units 1/nm, 1/nm^2.
+    weights      quadrature weights including the area element: sum(weights) = area (nm^2).
+
+All fields except ``weights`` are pointwise values.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+
+
+@dataclasses.dataclass(frozen=True)
+class Geometry:
+    """Membrane quantities at N points (see the module docstring for conventions).
+
+    Attributes:
+        params: (N, 2) parameter coordinates s.
+        points: (N, 3) positions r.
+        r1, r2: (N, 3) tangents dr/ds1, dr/ds2.
+        r11, r12, r22: (N, 3) second derivatives of r.
+        normals: (N, 3) unit outward normals.
+        metric: (N, 2, 2) first fundamental form a_ij.
+        second_form: (N, 2, 2) second fundamental form b_ij.
+        area_element: (N,) sqrt(a).
+        weights: (N,) quadrature weight times sqrt(a).
+        mean_curvature, gaussian_curvature: (N,) H and K.
+        k1, k2: (N,) principal curvatures, k1 <= k2.
+    """
+
+    params: torch.Tensor
+    points: torch.Tensor
+    r1: torch.Tensor
+    r2: torch.Tensor
+    r11: torch.Tensor
+    r12: torch.Tensor
+    r22: torch.Tensor
+    normals: torch.Tensor
+    metric: torch.Tensor
+    second_form: torch.Tensor
+    area_element: torch.Tensor
+    weights: torch.Tensor
+    mean_curvature: torch.Tensor
+    gaussian_curvature: torch.Tensor
+    k1: torch.Tensor
+    k2: torch.Tensor
+
+    @property
+    def area(self) -> torch.Tensor:
+        """Total area sum(weights), a scalar in nm^2."""
+        return self.weights.sum()
+
+    def __len__(self) -> int:
+        return self.points.shape[0]
+
+
+def _safe_sqrt(x: torch.Tensor) -> torch.Tensor:
+    """sqrt(max(x, 0)) with a zero (not infinite) gradient where x <= 0.
+
+    Used for sqrt(H^2 - K), which vanishes at umbilic points (a flat sheet is umbilic
+    everywhere); there the principal curvatures are not differentiable and we take the
+    zero subgradient.
+    """
+    positive = x > 0
+    return torch.where(positive, torch.sqrt(torch.where(positive, x, torch.ones_like(x))), torch.zeros_like(x))
+
+
+def geometry_from_derivatives(derivs: torch.Tensor, params: torch.Tensor, param_weights: torch.Tensor) -> Geometry:
+    """Geometry from the position and its derivatives.
+
+    Args:
+        derivs: six (N, 3) tensors (or a (6, N, 3) tensor) r, r_1, r_2, r_11, r_12, r_22.
+        params: (N, 2) parameter coordinates.
+        param_weights: (N,) parameter-space weights (nm^2 for areas, nm for lines).
+
+    Returns:
+        Geometry with ``weights = param_weights * sqrt(a)``.
+    """
+    r, r1, r2, r11, r12, r22 = derivs
+    cross = torch.linalg.cross(r1, r2, dim=-1)  # (N, 3)
+    jac = torch.linalg.vector_norm(cross, dim=-1)  # (N,) sqrt(a)
+    n = cross / jac[:, None]
+    a11 = (r1 * r1).sum(-1)
+    a12 = (r1 * r2).sum(-1)
+    a22 = (r2 * r2).sum(-1)
+    b11 = (r11 * n).sum(-1)
+    b12 = (r12 * n).sum(-1)
+    b22 = (r22 * n).sum(-1)
+    det_a = jac**2
+    mean = -(a22 * b11 - 2 * a12 * b12 + a11 * b22) / (2 * det_a)
+    gauss = (b11 * b22 - b12**2) / det_a
+    root = _safe_sqrt(mean**2 - gauss)
+    metric = torch.stack([torch.stack([a11, a12], -1), torch.stack([a12, a22], -1)], -2)
+    second = torch.stack([torch.stack([b11, b12], -1), torch.stack([b12, b22], -1)], -2)
+    return Geometry(
+        params=params,
+        points=r,
+        r1=r1,
+        r2=r2,
+        r11=r11,
+        r12=r12,
+        r22=r22,
+        normals=n,
+        metric=metric,
+        second_form=second,
+        area_element=jac,
+        weights=param_weights * jac,
+        mean_curvature=mean,
+        gaussian_curvature=gauss,
+        k1=mean - root,
+        k2=mean + root,
+    )

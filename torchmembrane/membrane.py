@@ -1,0 +1,393 @@
+"""The box-spline membrane as an ``nn.Module``.
+
+The parameter is the (n1 - 1, n2 + 2, 3) array of free control points X (nm);
+``forward()`` maps it through fixed basis matrices to a :class:`Geometry` at the
+quadrature points.  Nothing derived from X is cached between calls.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Callable
+
+import numpy as np
+import scipy.sparse
+import scipy.sparse.linalg
+import torch
+from torch import nn
+
+from . import _checks
+from .geometry.basis import ControlGrid, element_basis, point_basis, sparse_rows
+from .geometry.quadrature import RULES, Quadrature, make_rule
+from .geometry.surface import Geometry, geometry_from_derivatives
+
+BACKENDS = ("element", "sparse")
+
+
+@dataclasses.dataclass(frozen=True)
+class LineSamples:
+    """Samples of a parameter line s2 = c (or of the rear boundary).
+
+    Attributes:
+        geometry: Geometry at the M line points; its ``weights`` are length weights
+            (|r_1| times the Gauss weight in s1), so ``weights.sum()`` is the length in nm.
+        tangent: (M, 3) unit tangent r_1 / |r_1| of the line.
+        conormal: (M, 3) unit vector in the tangent plane, normal to the line and
+            pointing into the membrane (towards larger s2 at s2 = 0, smaller at s2 = L2;
+            towards larger s2 for an interior line).
+    """
+
+    geometry: Geometry
+    tangent: torch.Tensor
+    conormal: torch.Tensor
+
+    @property
+    def points(self) -> torch.Tensor:
+        return self.geometry.points
+
+    @property
+    def weights(self) -> torch.Tensor:
+        return self.geometry.weights
+
+
+class _SparseProduct(torch.autograd.Function):
+    """y -> B y with a transpose stored once, so backward builds nothing."""
+
+    @staticmethod
+    def forward(ctx, matrix, matrix_t, y):
+        ctx.matrix_t = matrix_t
+        return matrix @ y
+
+    @staticmethod
+    def backward(ctx, grad):
+        return None, None, ctx.matrix_t @ grad.contiguous()
+
+
+def _to_torch_csr(mat: scipy.sparse.spmatrix, dtype, device) -> torch.Tensor:
+    mat = mat.tocsr()
+    mat.sort_indices()
+    return torch.sparse_csr_tensor(
+        torch.as_tensor(mat.indptr, dtype=torch.int64),
+        torch.as_tensor(mat.indices, dtype=torch.int64),
+        torch.as_tensor(mat.data),
+        size=mat.shape,
+    ).to(device=device, dtype=dtype)
+
+
+class Membrane(nn.Module):
+    """A membrane periodic in x, represented by three-direction quartic box splines.
+
+    Args:
+        n1, n2: parameter grid points in s1 (periodic, h1 = x_max/(n1 - 1)) and s2.
+        x_max: period in x (nm), equal to the parameter length L1.
+        L2: parameter length in s2 (nm).
+        q: sub-triangles per element edge; for ``rule="paper"`` the paper's refinement.
+        rule: quadrature rule, one of ``"paper"`` (centroids of the q^2 sub-triangles),
+            ``"radon7"`` (symmetric 7-point, degree 5, on each sub-triangle) or
+            ``"gauss"`` (collapsed Gauss with ``order`` x ``order`` points on each).
+        order: points per direction of the ``"gauss"`` rule.
+        control_points: (n1 - 1, n2 + 2, 3) initial X; default the flat sheet (s1, s2, 0).
+        dtype, device: of the parameter and buffers (float64 by default).
+        backend: ``"element"`` (gather 12 control points per triangle and a small dense
+            product; the default) or ``"sparse"`` (the stacked sparse basis matrix).
+    """
+
+    def __init__(
+        self,
+        n1: int,
+        n2: int,
+        x_max: float,
+        L2: float,
+        *,
+        q: int = 4,
+        rule: str = "paper",
+        order: int = 4,
+        control_points: torch.Tensor | None = None,
+        dtype: torch.dtype = torch.float64,
+        device: torch.device | str | None = None,
+        backend: str = "element",
+    ):
+        super().__init__()
+        _checks.float_dtype("dtype", dtype)
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        if rule not in RULES:
+            raise ValueError(f"rule must be one of {RULES}, got {rule!r}")
+        self.grid = ControlGrid(n1, n2, x_max, L2)
+        self.rule: Quadrature = make_rule(rule, q, order)
+        self.backend = backend
+        if control_points is None:
+            control_points = torch.as_tensor(self.grid.flat_control_points(), dtype=dtype, device=device)
+        else:
+            _checks.finite_tensor("control_points", control_points, self.grid.shape + (3,))
+            if device is not None and control_points.device != torch.device(device):
+                raise ValueError(
+                    f"control_points is on {control_points.device} but device={device!r}; pass one or move it"
+                )
+            control_points = control_points.detach().to(dtype=dtype).clone()
+        self.control_points = nn.Parameter(control_points)
+        dev = self.control_points.device
+        basis = element_basis(self.grid, self.rule)
+        self.register_buffer("_offset", torch.as_tensor(self.grid.offset(), dtype=dtype, device=dev))
+        # (2, 12, E_c): gather layout so that the product is one batched matmul
+        self.register_buffer("_index", torch.as_tensor(basis.index.transpose(0, 2, 1).copy(), device=dev))
+        p = basis.phi.shape[2]
+        self.register_buffer("_phi", torch.as_tensor(basis.phi.reshape(2, 6 * p, 12), dtype=dtype, device=dev))
+        self.register_buffer("_params", torch.as_tensor(basis.params, dtype=dtype, device=dev))
+        self.register_buffer("_param_weights", torch.as_tensor(basis.param_weights, dtype=dtype, device=dev))
+        self._line_cache: dict = {}
+        if backend == "sparse":
+            matrix = self.sparse_matrix()
+            self.register_buffer("_matrix", _to_torch_csr(matrix, dtype, dev))
+            self.register_buffer("_matrix_t", _to_torch_csr(matrix.T, dtype, dev))
+
+    # ------------------------------------------------------------------ basics
+    @property
+    def num_points(self) -> int:
+        """N, the number of quadrature points."""
+        return self._params.shape[0]
+
+    def extra_repr(self) -> str:
+        g = self.grid
+        return (
+            f"n1={g.n1}, n2={g.n2}, x_max={g.x_max}, L2={g.L2}, rule={self.rule.name!r}, q={self.rule.q}, "
+            f"points={self.num_points}, backend={self.backend!r}"
+        )
+
+    def periodic_part(self) -> torch.Tensor:
+        """(C, 3) the periodic coefficients Y = X - (j1 h1, 0, 0), flattened."""
+        return (self.control_points - self._offset).reshape(-1, 3)
+
+    def sparse_matrix(self) -> scipy.sparse.csr_matrix:
+        """The stacked (6 N, C) basis matrix (value, d1, d2, d11, d12, d22 blocks), float64.
+
+        Row ``k N + i`` maps Y to quantity k at quadrature point i, in the point order of
+        ``forward()``.  Built from the same tables as the element path; 12 non-zeros a row
+        (fewer after merging repeated columns on the smallest grids).
+        """
+        idx = self._index.cpu().numpy().transpose(0, 2, 1)  # (2, E, 12)
+        phi = self._phi.detach().cpu().double().numpy().reshape(2, 6, -1, 12)  # (2, 6, P, 12)
+        p, e = phi.shape[2], idx.shape[1]
+        index = np.broadcast_to(idx[:, None], (2, p, e, 12)).reshape(-1, 12)
+        values = np.broadcast_to(phi[:, :, :, None], (2, 6, p, e, 12)).transpose(1, 0, 2, 3, 4).reshape(6, -1, 12)
+        rows, cols, vals = sparse_rows(index, values, self.grid.num_control)
+        n = index.shape[0]
+        return scipy.sparse.csr_matrix((vals, (rows, cols)), shape=(6 * n, self.grid.num_control))
+
+    # ------------------------------------------------------------------ forward
+    def _derivatives(self) -> torch.Tensor:
+        """(6, N, 3) periodic part of r and its derivatives at the quadrature points."""
+        y = self.periodic_part()
+        n = self.num_points
+        if self.backend == "sparse":
+            return _SparseProduct.apply(self._matrix, self._matrix_t, y).reshape(6, n, 3)
+        e = self._index.shape[2]
+        g = y[self._index].reshape(2, 12, 3 * e)  # (2, 12, 3 E_c)
+        out = torch.matmul(self._phi, g)  # (2, 6 P, 3 E_c)
+        return out.reshape(2, 6, -1, e, 3).transpose(0, 1).reshape(6, n, 3)
+
+    def _with_affine(self, derivs: torch.Tensor, s1: torch.Tensor):
+        """Add (s1, 0, 0) to r and e_x to r_1: the six (M, 3) tensors."""
+        r, r1, *rest = derivs.unbind(0)
+        zeros = torch.zeros_like(s1)
+        r = r + torch.stack([s1, zeros, zeros], dim=-1)
+        r1 = r1 + torch.tensor([1.0, 0.0, 0.0], dtype=r1.dtype, device=r1.device)
+        return (r, r1, *rest)
+
+    def forward(self) -> Geometry:
+        """Geometry at the quadrature points (N of them, ordered orientation, point, cell)."""
+        derivs = self._with_affine(self._derivatives(), self._params[:, 0])
+        return geometry_from_derivatives(derivs, self._params, self._param_weights)
+
+    def evaluate(self, s: torch.Tensor | np.ndarray, param_weights: torch.Tensor | None = None) -> Geometry:
+        """Geometry at arbitrary parameter points s (M, 2); s1 may lie outside [0, L1).
+
+        ``param_weights`` (M,) default to ones, so ``weights`` is then the area element.
+        """
+        s_np = np.asarray(torch.as_tensor(s).detach().cpu(), dtype=np.float64)
+        if s_np.ndim != 2 or s_np.shape[1] != 2:
+            raise ValueError(f"s must have shape (M, 2), got {s_np.shape}")
+        if not np.isfinite(s_np).all():
+            raise ValueError("s contains NaN or infinite values")
+        if (s_np[:, 1] < -1e-9 * self.grid.L2).any() or (s_np[:, 1] > self.grid.L2 * (1 + 1e-9)).any():
+            raise ValueError(f"s[:, 1] must lie in [0, L2] = [0, {self.grid.L2}]")
+        index, phi = point_basis(self.grid, s_np)
+        return self._evaluate_basis(
+            torch.as_tensor(index, device=self._index.device),
+            torch.as_tensor(phi, dtype=self._phi.dtype, device=self._phi.device),
+            torch.as_tensor(s_np, dtype=self._phi.dtype, device=self._phi.device),
+            param_weights,
+        )
+
+    def _evaluate_basis(self, index, phi, s, param_weights=None) -> Geometry:
+        y = self.periodic_part()
+        derivs = torch.einsum("dmk,mkc->dmc", phi, y[index])  # (6, M, 3)
+        if param_weights is None:
+            param_weights = torch.ones_like(s[:, 0])
+        return geometry_from_derivatives(self._with_affine(derivs, s[:, 0]), s, param_weights)
+
+    # ------------------------------------------------------------------ lines
+    def line(self, c: float, points_per_cell: int = 4) -> LineSamples:
+        """Samples of the parameter line s2 = c, Gauss-Legendre in s1 on every cell."""
+        c = _checks.finite_real("c", c)
+        if not 0 <= c <= self.grid.L2:
+            raise ValueError(f"c must lie in [0, L2] = [0, {self.grid.L2}], got {c}")
+        sign = -1.0 if c == self.grid.L2 else 1.0
+        return self._lines((c,), (sign,), points_per_cell)
+
+    def boundary(self, points_per_cell: int = 4) -> LineSamples:
+        """Samples of the rear boundary Gamma_r: s2 = 0 followed by s2 = L2."""
+        return self._lines((0.0, self.grid.L2), (1.0, -1.0), points_per_cell)
+
+    def _lines(self, values, signs, points_per_cell) -> LineSamples:
+        if not isinstance(points_per_cell, int) or points_per_cell < 1:
+            raise ValueError(f"points_per_cell must be an integer >= 1, got {points_per_cell!r}")
+        key = (values, signs, points_per_cell, self._phi.device, self._phi.dtype)
+        if key not in self._line_cache:
+            t, w = np.polynomial.legendre.leggauss(points_per_cell)
+            h1 = self.grid.h1
+            s1 = ((np.arange(self.grid.n1 - 1)[:, None] + (t[None, :] + 1) / 2) * h1).reshape(-1)
+            w1 = np.tile(w * h1 / 2, self.grid.n1 - 1)
+            s = np.concatenate([np.stack([s1, np.full_like(s1, v)], -1) for v in values])
+            index, phi = point_basis(self.grid, s)
+            sgn = np.concatenate([np.full_like(s1, g) for g in signs])
+            to = dict(dtype=self._phi.dtype, device=self._phi.device)
+            self._line_cache[key] = (
+                torch.as_tensor(index, device=self._index.device),
+                torch.as_tensor(phi, **to),
+                torch.as_tensor(s, **to),
+                torch.as_tensor(np.tile(w1, len(values)), **to),
+                torch.as_tensor(sgn, **to),
+            )
+        index, phi, s, w1, sgn = self._line_cache[key]
+        geo = self._evaluate_basis(index, phi, s)
+        speed = torch.linalg.vector_norm(geo.r1, dim=-1)
+        tangent = geo.r1 / speed[:, None]
+        along = geo.r2 - (geo.r2 * tangent).sum(-1, keepdim=True) * tangent
+        conormal = sgn[:, None] * along / torch.linalg.vector_norm(along, dim=-1, keepdim=True)
+        geo = dataclasses.replace(geo, weights=w1 * speed)
+        return LineSamples(geometry=geo, tangent=tangent, conormal=conormal)
+
+    # ------------------------------------------------------------------ summaries
+    def area(self) -> torch.Tensor:
+        """Surface area (nm^2) by the membrane's quadrature rule."""
+        return self().area
+
+    # ------------------------------------------------------------------ fitting
+    @classmethod
+    def fit(
+        cls,
+        fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+        n1: int,
+        n2: int,
+        x_max: float,
+        L2: float,
+        *,
+        fit_order: int = 4,
+        periodic_tol: float = 1e-8,
+        **kwargs,
+    ) -> "Membrane":
+        """Least-squares fit of the control points to a parametrized surface.
+
+        Minimises  int_S |r(s) - fn(s)|^2 ds  (a Gauss rule with ``fit_order`` x
+        ``fit_order`` points on every triangle), i.e. the L2 projection onto the spline
+        space, solved with a sparse Cholesky-free direct solve of the normal equations.
+
+        Args:
+            fn: ``fn(s1, s2) -> (..., 3)`` positions in nm for float64 tensors s1, s2;
+                must satisfy fn(L1, s2) = fn(0, s2) + (x_max, 0, 0).
+            n1, n2, x_max, L2: as for :class:`Membrane`.
+            fit_order: Gauss points per direction used for the projection.
+            periodic_tol: relative tolerance of the periodicity check.
+            **kwargs: forwarded to :class:`Membrane` (q, rule, order, dtype, device, backend).
+        """
+        if not callable(fn):
+            raise TypeError(f"fn must be callable fn(s1, s2) -> (..., 3), got {type(fn).__name__}")
+        grid = ControlGrid(n1, n2, x_max, L2)
+        _check_periodic(fn, grid, periodic_tol)
+        basis = element_basis(grid, make_rule("gauss", q=1, order=fit_order))
+        s = torch.as_tensor(basis.params)
+        target = _call_surface(fn, s[:, 0], s[:, 1], "fn").numpy()
+        index = np.broadcast_to(basis.index[:, None], (2, basis.phi.shape[2]) + basis.index.shape[1:]).reshape(-1, 12)
+        values = np.broadcast_to(basis.phi[:, 0, :, None], (2, basis.phi.shape[2], basis.index.shape[1], 12))
+        values = values.reshape(-1, 12)
+        rows = np.repeat(np.arange(index.shape[0]), 12)
+        mat = scipy.sparse.csr_matrix((values.reshape(-1), (rows, index.reshape(-1))), shape=(index.shape[0], grid.num_control))
+        weighted = mat.T.multiply(basis.param_weights[None, :]).tocsr()
+        normal = (weighted @ mat).tocsc()
+        rhs = weighted @ (target - np.stack([basis.params[:, 0], 0 * basis.params[:, 0], 0 * basis.params[:, 0]], -1))
+        y = scipy.sparse.linalg.splu(normal).solve(rhs)
+        control = torch.as_tensor(y.reshape(grid.shape + (3,)) + grid.offset())
+        device = kwargs.pop("device", None)
+        if device is not None:
+            control = control.to(device)
+        return cls(n1, n2, x_max, L2, control_points=control, device=device, **kwargs)
+
+    # ------------------------------------------------------------------ export
+    def vertex_params(self, q: int | None = None) -> np.ndarray:
+        """(V1, V2, 2) parameter grid of the refined triangulation's vertices (q per cell edge)."""
+        q = self.rule.q if q is None else q
+        if not isinstance(q, int) or q < 1:
+            raise ValueError(f"q must be an integer >= 1, got {q!r}")
+        s1 = np.linspace(0.0, self.grid.L1, (self.grid.n1 - 1) * q + 1)
+        s2 = np.linspace(0.0, self.grid.L2, (self.grid.n2 - 1) * q + 1)
+        return np.stack(np.meshgrid(s1, s2, indexing="ij"), -1)
+
+    def to_trimesh(self, q: int | None = None):
+        """The surface on the refined triangulation as a ``trimesh.Trimesh``.
+
+        Vertices are the paper's refinement vertices V of every element (shared between
+        neighbours); faces follow the three-direction mesh, oriented so that face normals
+        point out of the cell.  The periodic seam is left open: the column s1 = L1 is a
+        copy of s1 = 0 shifted by x_max, so tiling the mesh in x closes it.
+        Vertex attributes: ``mean_curvature``, ``gaussian_curvature``, ``k1``, ``k2``,
+        ``area_element``, ``s1``, ``s2``.
+        """
+        import trimesh
+
+        grid = self.vertex_params(q)
+        v1, v2 = grid.shape[:2]
+        with torch.no_grad():
+            geo = self.evaluate(grid.reshape(-1, 2))
+        ids = np.arange(v1 * v2).reshape(v1, v2)
+        a, b, c, d = ids[:-1, :-1], ids[1:, :-1], ids[1:, 1:], ids[:-1, 1:]
+        faces = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)])
+        attrs = {
+            "mean_curvature": geo.mean_curvature,
+            "gaussian_curvature": geo.gaussian_curvature,
+            "k1": geo.k1,
+            "k2": geo.k2,
+            "area_element": geo.area_element,
+            "s1": geo.params[:, 0],
+            "s2": geo.params[:, 1],
+        }
+        attrs = {k: v.detach().cpu().double().numpy() for k, v in attrs.items()}
+        return trimesh.Trimesh(
+            vertices=geo.points.detach().cpu().double().numpy(), faces=faces, vertex_attributes=attrs, process=False
+        )
+
+
+def _call_surface(fn, s1: torch.Tensor, s2: torch.Tensor, name: str) -> torch.Tensor:
+    out = fn(s1, s2)
+    if not isinstance(out, torch.Tensor):
+        out = torch.as_tensor(np.asarray(out))
+    if out.shape != s1.shape + (3,):
+        raise ValueError(f"{name}(s1, s2) must return shape {tuple(s1.shape) + (3,)}, got {tuple(out.shape)}")
+    out = out.detach().to(torch.float64).cpu()
+    if not torch.isfinite(out).all():
+        raise ValueError(f"{name} returned NaN or infinite values")
+    return out
+
+
+def _check_periodic(fn, grid: ControlGrid, tol: float) -> None:
+    s2 = torch.linspace(0.0, grid.L2, 17, dtype=torch.float64)
+    left = _call_surface(fn, torch.zeros_like(s2), s2, "fn")
+    right = _call_surface(fn, torch.full_like(s2, grid.L1), s2, "fn")
+    shift = torch.tensor([grid.x_max, 0.0, 0.0], dtype=torch.float64)
+    gap = (right - left - shift).abs().max().item()
+    scale = max(grid.x_max, grid.L2, left.abs().max().item())
+    if not math.isfinite(gap) or gap > tol * scale:
+        raise ValueError(
+            f"fn is not periodic as required: fn(L1, s2) - fn(0, s2) must equal (x_max, 0, 0) = "
+            f"({grid.x_max}, 0, 0); the largest deviation is {gap:.3g} nm"
+        )

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 from typing import Callable
 
 import numpy as np
@@ -66,12 +67,15 @@ class _SparseProduct(torch.autograd.Function):
 def _to_torch_csr(mat: scipy.sparse.spmatrix, dtype, device) -> torch.Tensor:
     mat = mat.tocsr()
     mat.sort_indices()
-    return torch.sparse_csr_tensor(
-        torch.as_tensor(mat.indptr, dtype=torch.int64),
-        torch.as_tensor(mat.indices, dtype=torch.int64),
-        torch.as_tensor(mat.data),
-        size=mat.shape,
-    ).to(device=device, dtype=dtype)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta")
+        return torch.sparse_csr_tensor(
+            torch.as_tensor(mat.indptr, dtype=torch.int64),
+            torch.as_tensor(mat.indices, dtype=torch.int64),
+            torch.as_tensor(mat.data),
+            size=mat.shape,
+            check_invariants=True,
+        ).to(device=device, dtype=dtype)
 
 
 class Membrane(nn.Module):
@@ -116,6 +120,7 @@ class Membrane(nn.Module):
         self.grid = ControlGrid(n1, n2, x_max, L2)
         self.rule: Quadrature = make_rule(rule, q, order)
         self.backend = backend
+        self._options = dict(q=q, rule=rule, order=order, backend=backend)
         if control_points is None:
             control_points = torch.as_tensor(self.grid.flat_control_points(), dtype=dtype, device=device)
         else:
@@ -153,6 +158,12 @@ class Membrane(nn.Module):
             f"n1={g.n1}, n2={g.n2}, x_max={g.x_max}, L2={g.L2}, rule={self.rule.name!r}, q={self.rule.q}, "
             f"points={self.num_points}, backend={self.backend!r}"
         )
+
+    def like(self, control_points: torch.Tensor) -> "Membrane":
+        """A new membrane on the same grid, rule and backend with other control points."""
+        g = self.grid
+        return type(self)(g.n1, g.n2, g.x_max, g.L2, control_points=control_points,
+                          dtype=control_points.dtype, device=control_points.device, **self._options)
 
     def periodic_part(self) -> torch.Tensor:
         """(C, 3) the periodic coefficients Y = X - (j1 h1, 0, 0), flattened."""

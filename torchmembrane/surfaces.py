@@ -123,3 +123,29 @@ class Hairpin:
     @property
     def area(self) -> float:
         return self.L1 * self.L2
+
+
+@dataclasses.dataclass(frozen=True)
+class CylinderPatch:
+    """Part of a cylinder of radius R around the x axis: r = (s1, R cos(s2/R), R sin(s2/R)).
+
+    The outward normal r_1 x r_2 points towards the axis (the cell lies outside the
+    cylinder), so by the package's sign convention k1 = -1/R, k2 = 0, H = -1/(2R).
+    Exact: int H^2 d sigma = L1 L2 / (4 R^2), area L1 L2.
+    """
+
+    L1: float = 400.0
+    radius: float = 200.0
+    L2: float = 600.0
+
+    def fn(self, s1: torch.Tensor, s2: torch.Tensor) -> torch.Tensor:
+        phi = s2 / self.radius
+        return torch.stack([s1, self.radius * torch.cos(phi), self.radius * torch.sin(phi)], -1)
+
+    @property
+    def willmore(self) -> float:
+        return self.L1 * self.L2 / (4 * self.radius**2)
+
+    @property
+    def area(self) -> float:
+        return self.L1 * self.L2

@@ -1,0 +1,195 @@
+"""The Membrane module: geometry on exact surfaces, periodicity, backends, lines, fitting, bad input."""
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import torchmembrane as tm
+from torchmembrane.surfaces import CylinderPatch, FlatSheet, Hairpin, SinusoidalSheet
+from torchmembrane.testing import perturbed_membrane
+
+
+def test_flat_sheet_is_exact():
+    mem = tm.Membrane(9, 7, 1000.0, 600.0, q=3)
+    geo = mem()
+    s = geo.params
+    torch.testing.assert_close(geo.points, torch.stack([s[:, 0], s[:, 1], torch.zeros_like(s[:, 0])], -1), atol=1e-10, rtol=0)
+    torch.testing.assert_close(geo.normals, torch.tensor([[0.0, 0.0, 1.0]]).double().expand_as(geo.normals))
+    assert geo.mean_curvature.abs().max() < 1e-15
+    assert geo.gaussian_curvature.abs().max() < 1e-15
+    assert math.isclose(mem.area().item(), 1000.0 * 600.0, rel_tol=1e-14)
+    assert geo.points.dtype == torch.float64 and len(geo) == mem.num_points == 2 * 8 * 6 * 9
+
+
+def test_cylinder_curvatures_and_sign_convention():
+    cyl = CylinderPatch()
+    mem = tm.Membrane.fit(cyl.fn, 9, 49, cyl.L1, cyl.L2, rule="gauss", order=4, q=1)
+    geo = mem()
+    R = cyl.radius
+    # pointwise curvature of the L2 fit is second-order accurate: (h2/R)^2 = 1.6e-3 here
+    torch.testing.assert_close(geo.mean_curvature, torch.full_like(geo.mean_curvature, -1 / (2 * R)), atol=1e-3 / R, rtol=0)
+    torch.testing.assert_close(geo.k1, torch.full_like(geo.k1, -1 / R), atol=1e-3 / R, rtol=0)
+    assert geo.k2.abs().max() < 1e-6 / R
+    assert (geo.k1 <= geo.k2).all()
+    # outward normal (cell outside the cylinder) points towards the axis
+    radial = geo.points[:, 1:] / geo.points[:, 1:].norm(dim=-1, keepdim=True)
+    assert ((geo.normals[:, 1:] * radial).sum(-1) < -0.999).all()
+
+
+def test_hairpin_tip_is_convex_and_normal_points_forward():
+    hp = Hairpin()
+    mem = tm.Membrane.fit(hp.fn, 9, 65, hp.L1, hp.L2, rule="gauss", order=4, q=1)
+    geo = mem.evaluate(torch.tensor([[100.0, hp.L2 / 2]], dtype=torch.float64))
+    torch.testing.assert_close(geo.normals[0], torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64), atol=1e-5, rtol=0)
+    assert math.isclose(geo.k2.item(), 2 * math.pi / hp.turn, rel_tol=1e-2)  # sign and size; accuracy: test_accuracy
+    assert abs(geo.k1.item()) < 1e-5
+    assert geo.mean_curvature.item() > 0
+
+
+def test_sinusoid_curvature_pointwise():
+    sheet = SinusoidalSheet()
+    mem = tm.Membrane.fit(sheet.fn, 33, 9, sheet.L1, sheet.L2, q=2)
+    geo = mem()
+    k = 2 * math.pi / sheet.L1
+    x = geo.params[:, 0]
+    f1 = sheet.amplitude * k * torch.cos(k * x)
+    f2 = -sheet.amplitude * k * k * torch.sin(k * x)
+    exact = -f2 / (2 * (1 + f1**2) ** 1.5)  # minus: the normal points to +z, the sign convention is convex-positive
+    err = (geo.mean_curvature - exact).abs().max() / exact.abs().max()
+    assert err < 2e-3
+
+
+def test_periodicity_of_the_surface():
+    mem = perturbed_membrane(6, 5, amplitude=4.0, seed=3)
+    rng = np.random.default_rng(0)
+    s = rng.uniform(0, 1, size=(50, 2)) * [100.0, 100.0]
+    g0 = mem.evaluate(torch.tensor(s))
+    g1 = mem.evaluate(torch.tensor(s + [100.0, 0.0]))
+    torch.testing.assert_close(g1.points - g0.points, torch.tensor([[100.0, 0.0, 0.0]]).double().expand(50, 3))
+    for name in ("r1", "r2", "r11", "r12", "r22", "mean_curvature", "gaussian_curvature"):
+        torch.testing.assert_close(getattr(g1, name), getattr(g0, name))
+
+
+def test_evaluate_matches_forward_at_quadrature_points():
+    mem = perturbed_membrane(6, 5, amplitude=3.0, seed=1, q=2)
+    geo = mem()
+    again = mem.evaluate(geo.params)
+    for name in ("points", "normals", "mean_curvature", "k1", "k2"):
+        torch.testing.assert_close(getattr(again, name), getattr(geo, name))
+
+
+def test_sparse_backend_matches_element_backend_values_and_gradients():
+    mem = perturbed_membrane(7, 6, amplitude=4.0, seed=2, q=3)
+    ref = tm.Membrane(7, 6, 100.0, 100.0, q=3, control_points=mem.control_points, backend="sparse")
+    e1 = tm.energies.Bending(1.0)(mem()) + tm.energies.AreaGlobal(1e-3, 9000.0)(mem())
+    e2 = tm.energies.Bending(1.0)(ref()) + tm.energies.AreaGlobal(1e-3, 9000.0)(ref())
+    e1.backward()
+    e2.backward()
+    torch.testing.assert_close(e1, e2)
+    torch.testing.assert_close(mem.control_points.grad, ref.control_points.grad)
+    # the scipy matrix has 12 entries a row on a grid with enough columns
+    mat = mem.sparse_matrix()
+    assert mat.shape == (6 * mem.num_points, mem.grid.num_control)
+    assert set(np.diff(mat.indptr)) == {12}
+
+
+def test_smallest_grid_merges_repeated_columns():
+    mem = perturbed_membrane(3, 2, amplitude=2.0, seed=4, q=1)
+    ref = tm.Membrane(3, 2, 100.0, 100.0, q=1, control_points=mem.control_points, backend="sparse")
+    torch.testing.assert_close(mem().mean_curvature, ref().mean_curvature)
+
+
+def test_to_float32_follows_buffers():
+    mem = perturbed_membrane(6, 5, amplitude=3.0).to(torch.float32)
+    geo = mem()
+    assert geo.points.dtype == torch.float32 and geo.weights.dtype == torch.float32
+    ref = perturbed_membrane(6, 5, amplitude=3.0)()
+    torch.testing.assert_close(geo.points.double(), ref.points, atol=1e-3, rtol=1e-5)
+
+
+def test_boundary_lines_of_the_flat_sheet():
+    mem = tm.Membrane(9, 5, 1000.0, 400.0)
+    line = mem.boundary()
+    assert math.isclose(line.weights.sum().item(), 2000.0, rel_tol=1e-14)
+    bottom = line.geometry.params[:, 1] == 0
+    torch.testing.assert_close(line.conormal[bottom], torch.tensor([[0.0, 1.0, 0.0]]).double().expand(int(bottom.sum()), 3))
+    torch.testing.assert_close(line.conormal[~bottom], torch.tensor([[0.0, -1.0, 0.0]]).double().expand(int((~bottom).sum()), 3))
+    torch.testing.assert_close(line.tangent, torch.tensor([[1.0, 0.0, 0.0]]).double().expand_as(line.tangent))
+    mid = mem.line(200.0)
+    assert torch.allclose(mid.points[:, 1], torch.tensor(200.0, dtype=torch.float64))
+    assert math.isclose(mid.weights.sum().item(), 1000.0, rel_tol=1e-14)
+
+
+def test_boundary_length_on_a_curved_sheet():
+    sheet = SinusoidalSheet()
+    mem = tm.Membrane.fit(sheet.fn, 33, 9, sheet.L1, sheet.L2)
+    length = mem.boundary(points_per_cell=6).weights.sum().item()
+    assert math.isclose(length, 2 * sheet.area / sheet.L2, rel_tol=1e-7)
+
+
+def test_fit_reproduces_spline_surfaces_exactly():
+    mem = perturbed_membrane(6, 5, amplitude=3.0, seed=6)
+
+    def fn(s1, s2):
+        s = torch.stack([s1.reshape(-1), s2.reshape(-1)], -1)
+        return mem.evaluate(s).points.detach().reshape(s1.shape + (3,))
+
+    again = tm.Membrane.fit(fn, 6, 5, 100.0, 100.0)
+    torch.testing.assert_close(again.control_points, mem.control_points.detach(), atol=1e-9, rtol=0)
+
+
+def test_fit_rejects_non_periodic_and_non_finite_fn():
+    bad = lambda s1, s2: torch.stack([s1, s2, s1 * 0.1], -1)  # noqa: E731 (z grows with x)
+    with pytest.raises(ValueError, match="not periodic"):
+        tm.Membrane.fit(bad, 9, 9, 100.0, 100.0)
+    nan = lambda s1, s2: torch.stack([s1, s2, torch.where(s2 > 50, torch.nan, 0.0)], -1)  # noqa: E731
+    with pytest.raises(ValueError, match="NaN"):
+        tm.Membrane.fit(nan, 9, 9, 100.0, 100.0)
+    shape = lambda s1, s2: torch.stack([s1, s2], -1)  # noqa: E731
+    with pytest.raises(ValueError, match="shape"):
+        tm.Membrane.fit(shape, 9, 9, 100.0, 100.0)
+    with pytest.raises(TypeError, match="fn must be callable"):
+        tm.Membrane.fit(3.0, 9, 9, 100.0, 100.0)
+
+
+@pytest.mark.parametrize(
+    "kwargs, error, match",
+    [
+        (dict(n1=2), ValueError, "n1 must be >= 3"),
+        (dict(n2=1), ValueError, "n2 must be >= 2"),
+        (dict(n1=5.0), TypeError, "n1 must be an integer"),
+        (dict(x_max=-1.0), ValueError, "x_max must be a positive"),
+        (dict(L2=float("nan")), ValueError, "L2 must be a positive"),
+        (dict(q=0), ValueError, "q must be an integer >= 1"),
+        (dict(rule="trapezoid"), ValueError, "rule must be one of"),
+        (dict(dtype=torch.int64), TypeError, "dtype must be a floating-point"),
+        (dict(backend="dense"), ValueError, "backend must be one of"),
+        (dict(control_points=torch.zeros(3, 3, 3, dtype=torch.float64)), ValueError, r"control_points must have shape \(4, 6, 3\)"),
+        (dict(control_points=torch.full((4, 6, 3), float("inf"), dtype=torch.float64)), ValueError, "control_points contains NaN"),
+        (dict(control_points=torch.zeros(4, 6, 3, dtype=torch.int64)), TypeError, "control_points must have a floating"),
+        (dict(control_points=torch.zeros(4, 6, 3, dtype=torch.float64), device="meta"), ValueError, "control_points is on cpu"),
+    ],
+)
+def test_bad_input_names_the_argument(kwargs, error, match):
+    args = dict(n1=5, n2=4, x_max=100.0, L2=100.0)
+    args.update(kwargs)
+    n1, n2, x_max, L2 = (args.pop(k) for k in ("n1", "n2", "x_max", "L2"))
+    with pytest.raises(error, match=match):
+        tm.Membrane(n1, n2, x_max, L2, **args)
+
+
+def test_evaluate_rejects_bad_points():
+    mem = tm.Membrane(5, 4, 100.0, 100.0)
+    with pytest.raises(ValueError, match=r"s\[:, 1\] must lie"):
+        mem.evaluate(torch.tensor([[1.0, 150.0]]))
+    with pytest.raises(ValueError, match="shape"):
+        mem.evaluate(torch.zeros(3))
+    with pytest.raises(ValueError, match="NaN"):
+        mem.evaluate(torch.tensor([[float("nan"), 1.0]]))
+
+
+def test_flat_sheet_factory():
+    sheet = FlatSheet(300.0, 200.0)
+    mem = tm.Membrane.fit(sheet.fn, 7, 5, sheet.L1, sheet.L2)
+    torch.testing.assert_close(mem.control_points, tm.Membrane(7, 5, 300.0, 200.0).control_points, atol=1e-9, rtol=0)

@@ -18,6 +18,7 @@ import torch
 from torch import nn
 
 from . import _checks
+from . import distance as _distance
 from .geometry.basis import ControlGrid, element_basis, point_basis, sparse_rows
 from .geometry.quadrature import RULES, Quadrature, make_rule
 from .geometry.surface import Geometry, geometry_from_derivatives
@@ -187,7 +188,7 @@ class Membrane(nn.Module):
 
     # ------------------------------------------------------------------ forward
     def _derivatives(self) -> torch.Tensor:
-        """(6, N, 3) periodic part of r and its derivatives at the quadrature points."""
+        """(6, N, 3) periodic part D of r and its derivatives at the quadrature points."""
         y = self.periodic_part()
         n = self.num_points
         if self.backend == "sparse":
@@ -207,7 +208,15 @@ class Membrane(nn.Module):
 
     def forward(self) -> Geometry:
         """Geometry at the quadrature points (N of them, ordered orientation, point, cell)."""
-        derivs = self._with_affine(self._derivatives(), self._params[:, 0])
+        return self.geometry_from_periodic(self._derivatives())
+
+    def geometry_from_periodic(self, derivs: torch.Tensor) -> Geometry:
+        """Geometry at the quadrature points from the periodic part D (6, N, 3) of r and its derivatives.
+
+        ``forward()`` is ``geometry_from_periodic(D)`` with D from the basis products; the
+        solver's preconditioner differentiates the local energy terms with respect to D.
+        """
+        derivs = self._with_affine(derivs, self._params[:, 0])
         return geometry_from_derivatives(derivs, self._params, self._param_weights)
 
     def evaluate(self, s: torch.Tensor | np.ndarray, param_weights: torch.Tensor | None = None) -> Geometry:
@@ -283,6 +292,24 @@ class Membrane(nn.Module):
     def area(self) -> torch.Tensor:
         """Surface area (nm^2) by the membrane's quadrature rule."""
         return self().area
+
+    def signed_distance(
+        self,
+        points: torch.Tensor,
+        method: str = "grid",
+        geometry: Geometry | None = None,
+        search_q: int | None = None,
+    ) -> torch.Tensor:
+        """Signed distances (M,) of points (M, 3) to the membrane in nm, > 0 inside the cell.
+
+        ``method="grid"`` is the paper's distance to the tangent plane at the nearest
+        fine grid point; ``method="exact"`` projects onto the spline surface.  Both are
+        differentiable with respect to the control points (the search is not).
+        ``geometry`` may pass ``self()`` already computed (used with the paper rule);
+        ``search_q`` picks the paper refinement searched (default the membrane's q).
+        See :mod:`torchmembrane.distance`.
+        """
+        return _distance.signed_distance(self, points, method=method, geometry=geometry, search_q=search_q)
 
     # ------------------------------------------------------------------ fitting
     @classmethod

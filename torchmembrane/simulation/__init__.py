@@ -1,0 +1,1 @@
+"""Scenes (what a simulation contains) and the time loop that runs them."""

@@ -1,0 +1,224 @@
+"""L-BFGS with a user-supplied preconditioner, as a closure-based torch optimizer.
+
+The two-loop recursion uses ``H0 = P^{-1}`` where P approximates the Hessian (for the
+membrane: the projected Hessian of the local energy terms, factorised once per
+quasistatic step); without one, ``H0 = (s.y / y.y) I``.  Each iteration:
+
+    d = -H g;   t: Armijo backtracking from t = 1;   x <- x + t d;
+    keep (s, y) = (t d, g_new - g) when s.y > 1e-10 |s| |y| (curvature condition).
+
+Convergence: ``|g|_inf <= max(grad_tol_abs, grad_tol * |g_0|_inf)`` or a relative
+energy change below ``energy_tol`` in two consecutive iterations.  A failed line
+search restores the parameters of the last accepted point; a closure that raises
+restores them and re-raises; a zero gradient at the start returns at once.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+
+import torch
+
+from .linesearch import backtracking
+
+
+@dataclasses.dataclass
+class SolveResult:
+    """What one ``step(closure)`` did.
+
+    Attributes:
+        converged: a tolerance was met.
+        reason: why it stopped, in words.
+        iterations, evaluations, line_search_steps: work done.
+        energy, energy_start: final and initial objective.
+        grad_norm: final |g|_inf.
+        parts_change: per-term change of the objective (final - initial), when the
+            closure returns ``(loss, parts)``.
+    """
+
+    converged: bool
+    reason: str
+    iterations: int
+    evaluations: int
+    line_search_steps: int
+    energy: float
+    energy_start: float
+    grad_norm: float
+    parts_change: dict = dataclasses.field(default_factory=dict)
+
+
+class PreconditionedLBFGS(torch.optim.Optimizer):
+    """Closure-based L-BFGS with an optional preconditioner and a safe line search.
+
+    Args:
+        params: the parameters (usually ``[membrane.control_points]``).
+        history: number of (s, y) pairs kept.
+        max_iter: iterations per ``step``.
+        grad_tol: relative gradient tolerance (to |g_0|_inf).
+        grad_tol_abs: absolute gradient tolerance (energy units per parameter unit).
+        energy_tol: relative energy change tolerance.
+    """
+
+    def __init__(self, params, history: int = 10, max_iter: int = 200, grad_tol: float = 1e-6,
+                 grad_tol_abs: float = 0.0, energy_tol: float = 1e-12):
+        for name, value in (("history", history), ("max_iter", max_iter)):
+            if not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+        for name, value in (("grad_tol", grad_tol), ("grad_tol_abs", grad_tol_abs), ("energy_tol", energy_tol)):
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+        defaults = dict(history=history, max_iter=max_iter, grad_tol=grad_tol, grad_tol_abs=grad_tol_abs,
+                        energy_tol=energy_tol)
+        super().__init__(params, defaults)
+        if len(self.param_groups) != 1:
+            raise ValueError("PreconditionedLBFGS supports a single parameter group")
+        self._params = self.param_groups[0]["params"]
+        self._precondition: Callable[[torch.Tensor], torch.Tensor] | None = None
+
+    # ----------------------------------------------------------- flat views
+    def _gather(self) -> torch.Tensor:
+        return torch.cat([p.detach().reshape(-1) for p in self._params])
+
+    def _gather_grad(self) -> torch.Tensor:
+        return torch.cat([(p.grad if p.grad is not None else torch.zeros_like(p)).reshape(-1) for p in self._params])
+
+    def _assign(self, flat: torch.Tensor) -> None:
+        offset = 0
+        for p in self._params:
+            n = p.numel()
+            p.copy_(flat[offset:offset + n].view_as(p))
+            offset += n
+
+    # ----------------------------------------------------------- memory
+    @property
+    def _memory(self) -> dict:
+        return self.state.setdefault(self._params[0], {"s": [], "y": []})
+
+    def reset(self) -> None:
+        """Forget the curvature pairs (call when the energy landscape changes, e.g. a tether breaks)."""
+        self._memory["s"].clear()
+        self._memory["y"].clear()
+
+    def set_preconditioner(self, apply: Callable[[torch.Tensor], torch.Tensor] | None) -> None:
+        """Use ``apply(v) ~ P^{-1} v`` (flat vectors) as the initial inverse Hessian; resets the memory."""
+        self._precondition = apply
+        self.reset()
+
+    def _direction(self, g: torch.Tensor) -> torch.Tensor:
+        s_list, y_list = self._memory["s"], self._memory["y"]
+        q = -g.clone()
+        alphas = []
+        rhos = [1.0 / torch.dot(y, s) for s, y in zip(s_list, y_list)]
+        for s, y, rho in reversed(list(zip(s_list, y_list, rhos))):
+            a = rho * torch.dot(s, q)
+            alphas.append(a)
+            q.add_(y, alpha=-a)
+        if self._precondition is not None:
+            r = self._precondition(q)
+        elif s_list:
+            r = q * (torch.dot(s_list[-1], y_list[-1]) / torch.dot(y_list[-1], y_list[-1]))
+        else:
+            r = q / max(q.abs().max().item(), 1e-300)  # first step: unit max-norm move
+        for (s, y, rho), a in zip(zip(s_list, y_list, rhos), reversed(alphas)):
+            b = rho * torch.dot(y, r)
+            r.add_(s, alpha=(a - b).item())
+        return r
+
+    # ----------------------------------------------------------- step
+    @torch.no_grad()
+    def step(self, closure) -> SolveResult:
+        """Minimise the closure's objective; the closure zeroes grads, evaluates and backpropagates.
+
+        The closure returns the loss tensor, or ``(loss, parts)`` with ``parts`` a dict of
+        named scalar tensors.
+        """
+        group = self.param_groups[0]
+        counts = {"evaluations": 0}
+
+        def evaluate():
+            with torch.enable_grad():
+                out = closure()
+            counts["evaluations"] += 1
+            loss, parts = out if isinstance(out, tuple) else (out, {})
+            return float(loss), {k: float(v) for k, v in parts.items()}
+
+        x0 = self._gather()
+        try:
+            f, parts0 = evaluate()
+        except Exception:
+            self._assign(x0)
+            raise
+        if not math.isfinite(f):
+            raise FloatingPointError(
+                "the objective is not finite at the starting point"
+                + (f" (terms: {', '.join(k for k, v in parts0.items() if not math.isfinite(v))})" if parts0 else "")
+            )
+        g = self._gather_grad()
+        f_start, parts = f, parts0
+        g0_norm = g.abs().max().item()
+        tol = max(group["grad_tol_abs"], group["grad_tol"] * g0_norm)
+        result = dict(iterations=0, line_search_steps=0)
+
+        def finish(converged, reason):
+            return SolveResult(
+                converged=converged, reason=reason, iterations=result["iterations"],
+                evaluations=counts["evaluations"], line_search_steps=result["line_search_steps"],
+                energy=f, energy_start=f_start, grad_norm=g.abs().max().item(),
+                parts_change={k: parts[k] - parts0[k] for k in parts0 if k in parts},
+            )
+
+        if g0_norm == 0.0:
+            return finish(True, "zero gradient at the start")
+        small_changes = 0
+        x = x0
+        for it in range(1, group["max_iter"] + 1):
+            d = self._direction(g)
+            slope = torch.dot(g, d).item()
+            if not slope < 0:
+                self.reset()
+                d = self._direction(g)
+                slope = torch.dot(g, d).item()
+                if not slope < 0:
+                    d, slope = -g, -torch.dot(g, g).item()
+
+            trial = {}
+
+            def phi(t):
+                self._assign(x + t * d)
+                value, trial_parts = evaluate()
+                trial["parts"] = trial_parts  # backtracking returns on the accepted evaluation
+                return value
+
+            try:
+                ls = backtracking(phi, f, slope, step=1.0)
+            except Exception:
+                self._assign(x)
+                raise
+            result["line_search_steps"] += ls.evaluations
+            if not ls.ok:
+                self._assign(x)
+                evaluate()  # leave the gradients of the restored point in .grad
+                self.reset()
+                return finish(False, f"line search failed: {ls.reason}")
+            parts = trial["parts"]
+            g_new = self._gather_grad()
+            s = ls.step * d
+            y = g_new - g
+            sy = torch.dot(s, y).item()
+            if sy > 1e-10 * s.norm().item() * y.norm().item():
+                mem = self._memory
+                mem["s"].append(s)
+                mem["y"].append(y)
+                if len(mem["s"]) > group["history"]:
+                    mem["s"].pop(0)
+                    mem["y"].pop(0)
+            change = abs(ls.value - f)
+            x, f, g = x + s, ls.value, g_new
+            result["iterations"] = it
+            if g.abs().max().item() <= tol:
+                return finish(True, f"gradient below {tol:.3g}")
+            small_changes = small_changes + 1 if change <= group["energy_tol"] * max(1.0, abs(f)) else 0
+            if small_changes >= 2:
+                return finish(True, "energy change below tolerance")
+        return finish(False, f"iteration budget of {group['max_iter']} reached")

@@ -1,0 +1,164 @@
+"""Run every benchmark and write their tables to benchmarks/README.md.
+
+    python benchmarks/run_all.py [--out benchmarks/README.md] [--threads 1] [--only NAME ...] [--quick]
+
+Each benchmark is a script of this folder that prints a markdown table; it runs as its own
+subprocess (so its thread settings take effect before numpy and torch load) and its
+output is copied into the README under a heading, with the command line, the machine's
+core count and the date.  Ratios inside one table come from one run; absolute times of
+different tables (or different runs) are not comparable on a shared machine.
+
+To add a benchmark, append a ``Benchmark`` to ``BENCHMARKS``.  ``--quick`` runs every
+benchmark at toy sizes (for the tests); its README is not one to keep.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+
+
+@dataclasses.dataclass(frozen=True)
+class Benchmark:
+    """One entry: ``python benchmarks/<script> <args> --threads T``.
+
+    Attributes:
+        name: heading in the README (also the key of ``--only``).
+        script: file name in benchmarks/.
+        description: one or two sentences above the table.
+        args: arguments of the full run.
+        quick_args: arguments of the ``--quick`` run (toy sizes).
+    """
+
+    name: str
+    script: str
+    description: str
+    args: tuple[str, ...] = ()
+    quick_args: tuple[str, ...] = ()
+
+
+BENCHMARKS: list[Benchmark] = [
+    Benchmark(
+        "core",
+        "bench_core.py",
+        "Basis products, forward and forward + backward of the core at n1 = n2 = 129, q = 4, "
+        "against a plain scipy.sparse product.",
+        args=("--n", "129", "--q", "4", "--repeat", "5"),
+        quick_args=("--n", "9", "--q", "2", "--repeat", "1"),
+    ),
+    Benchmark(
+        "scaling",
+        "bench_scaling.py",
+        "Energy + gradient (Bending + AreaGlobal) against resolution, paper rule q = 4: "
+        "the time per point should stay flat (linear growth).",
+        args=("--sizes", "17", "33", "65", "129", "--q", "4", "--repeat", "5"),
+        quick_args=("--sizes", "9", "17", "33", "--q", "2", "--repeat", "1"),
+    ),
+    Benchmark(
+        "distance",
+        "bench_distance.py",
+        "The obstacle terms (distance search + Push + Tether) against the number of obstacles, "
+        "relative to the bending energy's forward + backward.",
+        args=("--n", "129", "--q", "4", "--repeat", "5"),
+        quick_args=("--n", "9", "--q", "2", "--repeat", "1", "--sizes", "10", "100"),
+    ),
+    # ------------------------------------------------------------------
+    # BENCHMARK ENTRIES TO ADD HERE (issue 6): the solver's time per quasistatic step
+    # against resolution, and the whole section 4 scene.  One Benchmark(...) each, with a
+    # script in this folder that prints a markdown table.
+    # ------------------------------------------------------------------
+]
+
+
+def _git_commit() -> str:
+    try:
+        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True, timeout=10)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT, capture_output=True,
+                               text=True, timeout=10)
+        return out.stdout.strip() + (" (with uncommitted changes)" if dirty.stdout.strip() else "")
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def run_one(bench: Benchmark, threads: int, quick: bool, timeout: float) -> tuple[str, str, bool, float]:
+    """(command line, markdown or error text, ok, seconds) of one benchmark."""
+    argv = [sys.executable, str(HERE / bench.script), *(bench.quick_args if quick else bench.args),
+            "--threads", str(threads)]
+    env = dict(os.environ)
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        env[var] = str(threads)
+    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    shown = "python " + " ".join([f"benchmarks/{bench.script}", *argv[2:]])
+    start = time.perf_counter()
+    try:
+        proc = subprocess.run(argv, cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout)
+    except subprocess.TimeoutExpired:
+        return shown, f"timed out after {timeout:.0f} s", False, time.perf_counter() - start
+    seconds = time.perf_counter() - start
+    if proc.returncode != 0:
+        tail = "\n".join((proc.stderr or proc.stdout).strip().splitlines()[-15:])
+        return shown, f"failed (exit {proc.returncode}):\n\n```\n{tail}\n```", False, seconds
+    text = proc.stdout.strip()
+    # the scripts open with a level-1 heading; inside the README it is a level-3 one
+    lines = [("### " + line[2:]) if line.startswith("# ") else line for line in text.splitlines()]
+    return shown, "\n".join(lines), True, seconds
+
+
+def render(results, threads: int, quick: bool) -> str:
+    import torch
+
+    lines = [
+        "# Benchmarks",
+        "",
+        "Regenerate with `python benchmarks/run_all.py` (every table below, in one go).",
+        "",
+        f"* date: {datetime.date.today()}",
+        f"* machine: {os.cpu_count()} cores ({platform.machine()}, {platform.processor() or 'unknown CPU'}), "
+        f"{platform.system()} {platform.release()}",
+        f"* threads per benchmark: {threads}; Python {platform.python_version()}, torch {torch.__version__}",
+        f"* commit: {_git_commit()}",
+        "* ratios within one table come from one run (interleaved where the script says so); "
+        "absolute times of different tables are not comparable on a shared machine.",
+        "",
+    ]
+    if quick:
+        lines += ["**--quick run at toy sizes: not a measurement to keep.**", ""]
+    for bench, (shown, text, ok, seconds) in results:
+        lines += [f"## {bench.name}", "", bench.description, "", f"`{shown}` ({seconds:.0f} s)", "", text, ""]
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, default=HERE / "README.md")
+    # one thread: on a 2-core machine shared with other jobs a 2-thread pool spends its time
+    # waiting for the busy core (bench_scaling measured n = 33 slower per point than n = 129)
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--only", nargs="+", choices=[b.name for b in BENCHMARKS])
+    parser.add_argument("--quick", action="store_true", help="toy sizes, to check that every benchmark runs")
+    parser.add_argument("--timeout", type=float, default=1800.0, help="seconds per benchmark")
+    args = parser.parse_args(argv)
+    chosen = [b for b in BENCHMARKS if args.only is None or b.name in args.only]
+    results = []
+    for bench in chosen:
+        results.append((bench, run_one(bench, args.threads, args.quick, args.timeout)))
+        shown, _, ok, seconds = results[-1][1]
+        print(f"{'ok' if ok else 'FAILED'}: {shown} ({seconds:.0f} s)", file=sys.stderr)
+    text = render(results, args.threads, args.quick)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(text)
+    print(text)
+    return 0 if all(ok for _, (_, _, ok, _) in results) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

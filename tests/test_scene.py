@@ -115,7 +115,7 @@ def test_base_loads_with_defaults(tmp_path):
 
 def test_shipped_scenes_load():
     minimal = load_scene(SCENES / "minimal.toml")
-    assert minimal.effects.active == ("bending", "area", "push", "rear")
+    assert minimal.effects.active == ("bending", "area", "push", "volume", "rear", "tangential")
     assert (minimal.membrane.n1, minimal.membrane.n2, minimal.membrane.q) == (17, 17, 4)
     assert minimal.membrane.L2 == 400.0 and minimal.time.t_end == 1.0
     (obstacle,) = minimal.obstacles
@@ -123,7 +123,7 @@ def test_shipped_scenes_load():
     assert obstacle.position_at(1.0) == pytest.approx((200.0, 200.0, 15.0))
 
     model = load_scene(SCENES / "tethered_obstacles.toml")
-    assert model.effects.active == ("bending", "area", "area_local", "push", "tether", "pull", "rear")
+    assert model.effects.active == ("bending", "area", "area_local", "push", "tether", "pull", "rear", "tangential")
     assert model.membrane.initial.shape == "hairpin" and model.membrane.L2 == 600.0
     assert (model.membrane.n1, model.membrane.n2) == (17, 25)
     assert len(model.obstacles) == 5 and all(o.tethered for o in model.obstacles)

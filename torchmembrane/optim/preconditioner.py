@@ -1,0 +1,134 @@
+"""A sparse preconditioner from the projected Hessian of the local energy terms.
+
+Most terms of the membrane energy are sums over quadrature points of a density that
+depends on that point's 18 numbers D_i = (r, r_1, r_2, r_11, r_12, r_22)(s_i) only
+(bending, local area, tangential friction, and push/tether distances taken at a
+fixed nearest point).  Their Hessian with respect to D is block diagonal, 18 x 18 per
+point, so 18 Hessian-vector products with the probe vectors e_k repeated at every
+point give all blocks at once.  Each block is projected onto the positive
+semidefinite cone (negative eigenvalues set to zero), mapped to the 12 control points
+of its triangle,
+
+    K_e = sum_{p in e} Phi_p^T H_p^+ Phi_p,     Phi_p: (18, 36), entries phi_{d,p,k},
+
+and assembled into a sparse (3C, 3C) matrix, to which ``shift`` times its mean
+diagonal is added.  Its sparse LU factors give ``apply(v) = P^{-1} v``.  Non-local
+terms (the global area, the rear boundary) are left to the quasi-Newton updates.
+"""
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+import scipy.sparse
+import scipy.sparse.linalg
+import torch
+
+
+def block_hessians(local_energy: Callable[[torch.Tensor], torch.Tensor], derivs: torch.Tensor) -> torch.Tensor:
+    """Per-point Hessians (N, 18, 18) of a sum of per-point densities of D (6, N, 3)."""
+    d = derivs.detach().clone().requires_grad_(True)
+    with torch.enable_grad():
+        (grad,) = torch.autograd.grad(local_energy(d), d, create_graph=True)
+        cols = []
+        for k in range(18):
+            probe = torch.zeros_like(d)
+            probe[k // 3, :, k % 3] = 1.0
+            (hv,) = torch.autograd.grad(grad, d, probe, retain_graph=k < 17, allow_unused=True)
+            hv = torch.zeros_like(d) if hv is None else hv
+            cols.append(hv.permute(1, 0, 2).reshape(-1, 18))  # (N, 18) column k of every block
+    h = torch.stack(cols, dim=-1).detach()  # (N, 18, 18)
+    return 0.5 * (h + h.transpose(1, 2))
+
+
+def project_psd(blocks: torch.Tensor) -> torch.Tensor:
+    """Blocks (N, n, n) with their negative eigenvalues set to zero."""
+    vals, vecs = torch.linalg.eigh(blocks)
+    return (vecs * vals.clamp(min=0.0)[:, None, :]) @ vecs.transpose(1, 2)
+
+
+def assemble(membrane, blocks: torch.Tensor) -> scipy.sparse.csc_matrix:
+    """Sparse (3C, 3C) matrix sum_e K_e from per-point blocks in the membrane's point order."""
+    phi = membrane._phi.detach()  # (2, 6 P, 12)
+    index = membrane._index  # (2, 12, E)
+    e = index.shape[2]
+    p = phi.shape[1] // 6
+    phi = phi.reshape(2, 6, p, 12)
+    h = blocks.reshape(2, p, e, 6, 3, 6, 3)
+    k = torch.einsum("opedcfg,odpk,ofpl->oekclg", h, phi, phi)  # (2, E, 12, 3, 12, 3)
+    dof = (index.transpose(1, 2)[..., None] * 3 + torch.arange(3, device=index.device)).reshape(2, e, 36)  # (2, E, 36)
+    rows = dof[..., :, None].expand(2, e, 36, 36)
+    cols = dof[..., None, :].expand(2, e, 36, 36)
+    n = 3 * membrane.grid.num_control
+    values = k.reshape(2, e, 36, 36)
+    mat = scipy.sparse.coo_matrix(
+        (values.reshape(-1).cpu().double().numpy(), (rows.reshape(-1).cpu().numpy(), cols.reshape(-1).cpu().numpy())),
+        shape=(n, n),
+    )
+    return mat.tocsc()
+
+
+def point_gram(grid, params: np.ndarray, weights: np.ndarray, directions: np.ndarray) -> scipy.sparse.csc_matrix:
+    """Sparse (3C, 3C) matrix sum_k w_k (phi_k phi_k^T) kron (d_k d_k^T) of the values at parameter points.
+
+    The Gauss-Newton Hessian of  sum_k w_k (r(s_k) . d_k)^2 / 2  with respect to the control
+    points: the local part of the rear-boundary penalty, or a point contact with normal d_k.
+
+    Args:
+        params: (M, 2) parameter points; weights: (M,); directions: (3,) or (M, 3).
+    """
+    from ..geometry.basis import point_basis
+
+    index, phi = point_basis(grid, params)  # (M, 12), (6, M, 12)
+    val = phi[0]  # (M, 12)
+    directions = np.broadcast_to(np.asarray(directions, dtype=np.float64), (len(params), 3))
+    dd = directions[:, :, None] * directions[:, None, :]  # (M, 3, 3)
+    blocks = (weights[:, None, None, None, None] * val[:, :, None, None, None] * val[:, None, :, None, None]
+              * dd[:, None, None])  # (M, 12, 12, 3, 3)
+    dof = index[..., None] * 3 + np.arange(3)  # (M, 12, 3)
+    rows = np.broadcast_to(dof[:, :, None, :, None], blocks.shape)
+    cols = np.broadcast_to(dof[:, None, :, None, :], blocks.shape)
+    n = 3 * grid.num_control
+    return scipy.sparse.coo_matrix((blocks.reshape(-1), (rows.reshape(-1), cols.reshape(-1))), shape=(n, n)).tocsc()
+
+
+def local_hessian_preconditioner(membrane, local_energy: Callable[[torch.Tensor], torch.Tensor], shift: float = 1e-6,
+                                 extra: list | None = None, low_rank: list | None = None
+                                 ) -> Callable[[torch.Tensor], torch.Tensor]:
+    """``apply(v) ~ H^{-1} v`` for flat control-point vectors, from the projected local Hessian.
+
+    Args:
+        membrane: the Membrane (element backend).
+        local_energy: maps the periodic derivatives D (6, N, 3) (as ``membrane._derivatives()``)
+            to the sum of the local energy terms.
+        shift: relative diagonal shift, times the mean diagonal of the assembled matrix.
+        extra: further sparse (3C, 3C) PSD matrices to add (e.g. :func:`point_gram`).
+        low_rank: vectors u (3C,) whose outer products u u^T are added, applied with the
+            Woodbury identity (e.g. sqrt(2 mu_area) dA/dX for the global area penalty).
+    """
+    with torch.no_grad():
+        derivs = membrane._derivatives()
+    blocks = project_psd(block_hessians(local_energy, derivs))
+    mat = assemble(membrane, blocks)
+    for m in extra or []:
+        mat = mat + m
+    diag = mat.diagonal()
+    scale = float(np.mean(np.abs(diag))) if diag.size else 1.0
+    mat = mat + scipy.sparse.identity(mat.shape[0], format="csc") * (shift * max(scale, 1e-300))
+    lu = scipy.sparse.linalg.splu(mat.tocsc())
+    ref = membrane.control_points
+    if low_rank:
+        u = np.stack([v.detach().cpu().double().numpy() for v in low_rank], axis=1)  # (n, r)
+        pu = lu.solve(u)  # P^{-1} U
+        core = np.linalg.inv(np.eye(u.shape[1]) + u.T @ pu)  # (r, r)
+    else:
+        pu = core = None
+
+    def apply(v: torch.Tensor) -> torch.Tensor:
+        x = lu.solve(v.detach().cpu().double().numpy())
+        if pu is not None:
+            x = x - pu @ (core @ (u.T @ x))
+        return torch.as_tensor(x, dtype=ref.dtype, device=ref.device)
+
+    apply.matrix = mat  # for tests and diagnostics
+    return apply

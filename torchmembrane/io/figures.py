@@ -1,13 +1,11 @@
-"""Matplotlib figures of membranes (headless: the Agg backend is selected on import)."""
+"""Matplotlib figures of membranes, drawn with the object API (headless, no backend change)."""
 from __future__ import annotations
 
 from pathlib import Path
 
 import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+from matplotlib.figure import Figure  # the object API: no pyplot, no global backend switch
+import numpy as np
 
 
 def draw_mesh(ax, mesh, values=None, obstacles=None, cmap="coolwarm", label="mean curvature H (1/nm)"):
@@ -21,7 +19,7 @@ def draw_mesh(ax, mesh, values=None, obstacles=None, cmap="coolwarm", label="mea
     norm = matplotlib.colors.Normalize(-limit, limit)
     v = mesh.vertices
     surf = ax.plot_trisurf(v[:, 0], v[:, 1], v[:, 2], triangles=mesh.faces, linewidth=0.0, antialiased=False, shade=True)
-    surf.set_facecolor(plt.get_cmap(cmap)(norm(face_values)))
+    surf.set_facecolor(matplotlib.colormaps[cmap](norm(face_values)))
     if obstacles is not None and len(obstacles):
         obstacles = np.asarray(obstacles)
         ax.scatter(obstacles[:, 0], obstacles[:, 1], obstacles[:, 2], color="goldenrod", s=30, depthshade=False)
@@ -42,7 +40,7 @@ def save_meshes(path: Path, meshes: dict, obstacles: dict | None = None, view=(2
     """Save a figure with one 3D panel per titled mesh; returns the path."""
     ncols = ncols or len(meshes)
     nrows = int(np.ceil(len(meshes) / ncols))
-    fig = plt.figure(figsize=(4.2 * ncols, 4.0 * nrows))
+    fig = Figure(figsize=(4.2 * ncols, 4.0 * nrows))
     for k, (title, mesh) in enumerate(meshes.items()):
         ax = fig.add_subplot(nrows, ncols, k + 1, projection="3d")
         mappable = draw_mesh(ax, mesh, obstacles=(obstacles or {}).get(title))
@@ -53,5 +51,4 @@ def save_meshes(path: Path, meshes: dict, obstacles: dict | None = None, view=(2
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
-    plt.close(fig)
     return path

@@ -199,7 +199,8 @@ def _record(problem, step, t, summary, ruptures, reference_area_element, wall) -
 def simulate(problem: QuasistaticProblem, motion: Callable[[float], torch.Tensor] | None, *, t_end: float,
              dt: float, settings: SolverSettings = SolverSettings(), refine_events: bool = True,
              refine_fraction: float = 0.8, refine_substeps: int = 4, start_step: int = 0,
-             start_time: float = 0.0, relax: bool = True) -> Iterator[StepRecord]:
+             start_time: float = 0.0, relax: bool = True,
+             reference_area_element: torch.Tensor | None = None) -> Iterator[StepRecord]:
     """Run the quasistatic time loop, yielding a StepRecord per step.
 
     Args:
@@ -211,13 +212,17 @@ def simulate(problem: QuasistaticProblem, motion: Callable[[float], torch.Tensor
             ``refine_fraction`` F_max.
         start_step, start_time: where to continue (resume); ``relax`` solves at the start
             time first and yields it as step ``start_step`` (the initial relaxation).
+        reference_area_element: (N,) sqrt(a0) of the records' area ratios; default the
+            shape at the start (pass the initial shape's when resuming).
     """
     _checks.positive("t_end", t_end)
     _checks.positive("dt", dt)
     optimizer = PreconditionedLBFGS([problem.membrane.control_points], history=settings.history,
                                     max_iter=settings.max_inner, grad_tol=1e-8)
-    with torch.no_grad():
-        reference = problem.membrane().area_element.clone()
+    if reference_area_element is None:
+        with torch.no_grad():
+            reference_area_element = problem.membrane().area_element.clone()
+    reference = reference_area_element
     t, step = start_time, start_step
     if relax:
         start = time.perf_counter()

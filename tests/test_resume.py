@@ -1,0 +1,113 @@
+"""Kill-and-resume: a run killed with SIGKILL and resumed repeats an uninterrupted run bitwise (CPU, float64)."""
+from __future__ import annotations
+
+import os
+import random
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from torchmembrane.io.checkpoint import checkpoint_path, load_latest_checkpoint, save_checkpoint
+from torchmembrane.io.render import read_records
+
+ROOT = Path(__file__).resolve().parents[1]
+_SCRIPT = Path(sys.executable).with_name("torchmembrane")  # the console script of this environment
+CLI = [str(_SCRIPT)] if _SCRIPT.exists() else [sys.executable, "-m", "torchmembrane.cli"]
+
+
+def small_scene_toml(tmp_path: Path, **overrides) -> Path:
+    """The shipped minimal scene with a coarse grid and a short time span, written to tmp_path."""
+    text = (ROOT / "experiments" / "scenes" / "minimal.toml").read_text()
+    values = {"n1": 9, "n2": 9, "q": 2, "t_end": 0.5, "checkpoint_every": 1, **overrides}
+    for key, value in values.items():
+        text, count = re.subn(rf"^{key} = [^\n#]*", f"{key} = {value}", text, flags=re.M)
+        assert count == 1, key
+    path = tmp_path / "scene.toml"
+    path.write_text(text)
+    return path
+
+
+def _run(scene: Path, out: Path, *extra: str) -> subprocess.CompletedProcess:
+    return subprocess.run([*CLI, "run", str(scene), "--out", str(out), "--no-progress", *extra],
+                          capture_output=True, text=True, timeout=600)
+
+
+def _committed(folder: Path) -> list[Path]:
+    return sorted((folder / "checkpoints").glob("checkpoint_*.pt.sha256"))
+
+
+@pytest.mark.slow
+def test_sigkill_then_resume_repeats_the_uninterrupted_run_bitwise(tmp_path):
+    scene = small_scene_toml(tmp_path)
+    a, b = tmp_path / "A", tmp_path / "B"
+    done = _run(scene, a)
+    assert done.returncode == 0, done.stderr
+
+    proc = subprocess.Popen([*CLI, "run", str(scene), "--out", str(b), "--no-progress"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 300
+        while not _committed(b):
+            assert proc.poll() is None, "the run ended before it wrote a checkpoint"
+            assert time.monotonic() < deadline, "no checkpoint within 300 s"
+            time.sleep(0.05)
+        # a random moment after the first commit: possibly mid-step, mid-write or between the two renames
+        time.sleep(random.uniform(0.0, 2.0))
+        assert proc.poll() is None, "the run finished before it could be killed"
+        os.kill(proc.pid, signal.SIGKILL)
+        assert proc.wait(timeout=30) == -signal.SIGKILL
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert not (b / "final_state.pt").exists()
+
+    resumed = _run(scene, b, "--resume")
+    assert resumed.returncode == 0, resumed.stderr
+
+    final_a = torch.load(a / "final_state.pt")
+    final_b = torch.load(b / "final_state.pt")
+    assert torch.equal(final_a["membrane"]["control_points"], final_b["membrane"]["control_points"])
+    assert final_a["step"] == final_b["step"] and final_a["time"] == final_b["time"]
+    for key, value in final_a["problem"].items():
+        assert torch.equal(value, final_b["problem"][key]), key
+
+    traj_a, traj_b = torch.load(a / "trajectory.pt"), torch.load(b / "trajectory.pt")
+    assert traj_a.keys() == traj_b.keys()
+    for key in traj_a:
+        assert torch.equal(traj_a[key], traj_b[key]), key
+
+    def strip(records):
+        return [{k: v for k, v in r.items() if k != "wall_time"} for r in records]
+
+    # every field of every step record, the area ratios against the initial shape included
+    assert strip(read_records(a)) == strip(read_records(b))
+
+
+def test_truncated_newest_checkpoint_warns_and_falls_back(tmp_path):
+    folder = tmp_path / "checkpoints"
+    for step in (1, 2, 3):
+        save_checkpoint(folder, step, {"step": step, "x": torch.full((4,), float(step), dtype=torch.float64)})
+    newest = checkpoint_path(folder, 3)
+    data = newest.read_bytes()
+    newest.write_bytes(data[: len(data) // 2])  # a torn write
+    with pytest.warns(RuntimeWarning, match=r"checkpoint_000003\.pt is invalid .*truncated or corrupt"):
+        step, payload = load_latest_checkpoint(folder)
+    assert step == 2
+    assert torch.equal(payload["x"], torch.full((4,), 2.0, dtype=torch.float64))
+
+
+def test_uncommitted_newest_checkpoint_warns_and_falls_back(tmp_path):
+    folder = tmp_path / "checkpoints"
+    for step in (4, 5):
+        save_checkpoint(folder, step, {"step": step})
+    (folder / "checkpoint_000005.pt.sha256").unlink()  # killed between the data rename and the checksum rename
+    with pytest.warns(RuntimeWarning, match="missing"):
+        step, payload = load_latest_checkpoint(folder)
+    assert (step, payload) == (4, {"step": 4})

@@ -1,0 +1,96 @@
+"""Figures of a run folder: energies and solver work per step, obstacle forces, snapshots."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import matplotlib
+from matplotlib.figure import Figure  # the object API: no pyplot, no global backend switch
+import torch
+
+from .figures import save_meshes
+
+
+def read_records(folder: Path) -> list[dict]:
+    """The step records of a run folder (records.jsonl), last record per step wins (resumed runs)."""
+    by_step = {}
+    for line in (Path(folder) / "records.jsonl").read_text().splitlines():
+        if line.strip():
+            rec = json.loads(line)
+            by_step[rec["step"]] = rec
+    return [by_step[k] for k in sorted(by_step)]
+
+
+def membrane_at(folder: Path, step: int):
+    """The Membrane of a run folder at a recorded step (from trajectory.pt and scene.json)."""
+    from ..membrane import Membrane
+    from ..simulation.scene import Scene
+
+    folder = Path(folder)
+    scene = Scene.from_dict(json.loads((folder / "scene.json").read_text()))
+    traj = torch.load(folder / "trajectory.pt")
+    m = scene.membrane
+    return Membrane(m.n1, m.n2, m.x_max, m.L2, q=m.q, rule=m.rule, order=m.order,
+                    control_points=traj["control_points"][step].to(scene.torch_dtype), dtype=scene.torch_dtype)
+
+
+def render(folder: Path | str, snapshots: int = 6) -> list[Path]:
+    """Write figures/energies.png, figures/solver.png, figures/forces.png and figures/snapshots.png."""
+    folder = Path(folder)
+    records = read_records(folder)
+    out = folder / "figures"
+    out.mkdir(exist_ok=True)
+    t = [r["time"] for r in records]
+    paths = []
+
+    fig = Figure(figsize=(6.5, 4))
+    ax = fig.subplots()
+    for name in records[0]["parts"]:
+        ax.plot(t, [r["parts"][name] for r in records], label=name)
+    ax.plot(t, [r["energy"] for r in records], "k--", label="total")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("energy (pN nm)")
+    ax.set_yscale("symlog", linthresh=1e-2)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    paths.append(out / "energies.png")
+    fig.savefig(paths[-1], dpi=110)
+
+    fig = Figure(figsize=(9, 3.5))
+    axes = fig.subplots(1, 2)
+    axes[0].plot(t, [r["iterations"] for r in records], label="L-BFGS iterations")
+    axes[0].plot(t, [r["line_search_steps"] for r in records], label="line-search evaluations")
+    axes[0].set_xlabel("time (s)")
+    axes[0].legend(fontsize=8)
+    axes[1].plot(t, [r["min_area_ratio"] for r in records], label="min sqrt(a)/sqrt(a0)")
+    axes[1].plot(t, [r["max_area_ratio"] for r in records], label="max sqrt(a)/sqrt(a0)")
+    axes[1].set_xlabel("time (s)")
+    axes[1].legend(fontsize=8)
+    fig.tight_layout()
+    paths.append(out / "solver.png")
+    fig.savefig(paths[-1], dpi=110)
+
+    if records[0]["obstacle_forces"]:
+        fig = Figure(figsize=(6.5, 4))
+        ax = fig.subplots()
+        forces = list(zip(*[r["obstacle_forces"] for r in records]))
+        for i, f in enumerate(forces):
+            ax.plot(t, f, label=f"obstacle {i}")
+        ax.set_xlabel("time (s)")
+        ax.set_ylabel("force on the membrane (pN; > 0 pushes, < 0 tether pulls)")
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        paths.append(out / "forces.png")
+        fig.savefig(paths[-1], dpi=110)
+    
+    if (folder / "trajectory.pt").exists():
+        traj = torch.load(folder / "trajectory.pt")
+        count = len(traj["time"])
+        picks = sorted({round(k * (count - 1) / max(snapshots - 1, 1)) for k in range(snapshots)})
+        meshes, obstacles = {}, {}
+        for k in picks:
+            title = f"t = {float(traj['time'][k]):.2f} s"
+            meshes[title] = membrane_at(folder, k).to_trimesh()
+            obstacles[title] = traj["obstacles"][k].numpy()
+        paths.append(save_meshes(out / "snapshots.png", meshes, obstacles, ncols=3))
+    return paths

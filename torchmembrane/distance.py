@@ -333,7 +333,8 @@ def signed_distance(membrane, points: torch.Tensor, method: str = "grid", geomet
     on_edge = (s[:, 1] <= 1e-12 * L2) | (s[:, 1] >= L2 * (1 - 1e-12))
     if not on_edge.any():
         return plane
-    euclid = torch.sign(plane.detach()) * torch.linalg.vector_norm(torch.where(on_edge[:, None], e, torch.ones_like(e)), dim=-1)
+    norm = torch.linalg.vector_norm(torch.where(on_edge[:, None], e, torch.ones_like(e)), dim=-1)
+    euclid = torch.where(norm.detach() > 0, torch.sign(plane.detach()) * norm, plane)  # at e = 0 the plane's gradient
     return torch.where(on_edge, euclid, plane)
 
 

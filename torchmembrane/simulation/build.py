@@ -78,6 +78,14 @@ def build(scene: Scene, device: torch.device | str | None = None) -> Run:
                             q=cfg.q, rule=cfg.rule, order=cfg.order, dtype=dtype, device=device)
     with torch.no_grad():
         geometry = membrane()
+    sa = geometry.area_element
+    worst = int(torch.argmin(sa))
+    if not bool(torch.isfinite(sa).all()) or float(sa[worst]) <= 1e-8 * float(sa.mean()):
+        s = geometry.params[worst].tolist()
+        raise ValueError(
+            f"membrane.initial: the initial shape is degenerate near s = ({s[0]:.4g}, {s[1]:.4g}) nm "
+            f"(area element {float(sa[worst]):.3g} against a mean of {float(sa.mean()):.3g})"
+        )
     terms = build_terms(scene, geometry)
     for term in terms.values():
         term.to(device=membrane.control_points.device, dtype=dtype)

@@ -1,0 +1,418 @@
+"""Hard cases stay numerically stable (issue 7): each test states a bound on the outcome.
+
+Small grids (n1 = n2 = 9, q = 2) keep each solve short.  One line per case in
+docs/hard-cases.md says what it guards against.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from torchmembrane import distance
+from torchmembrane.energies import AreaGlobal, Bending, EnergyInputs
+from torchmembrane.energies.contact import Push, Tether
+from torchmembrane.membrane import Membrane
+from torchmembrane.obstacles import Obstacles
+from torchmembrane.optim import PreconditionedLBFGS
+from torchmembrane.simulation.build import build
+from torchmembrane.simulation.loop import SolverSettings, simulate, solve
+from torchmembrane.simulation.problem import QuasistaticProblem
+from torchmembrane.simulation.scene import Scene
+
+L = 400.0  # nm, x_max = L2 of the small scenes
+MU_VOL = 1e-5  # pN/nm^2
+SETTINGS = SolverSettings(grad_tol=1e-4, contact_tol=1e-3, max_outer=30, max_inner=40)
+
+
+def minimal_scene(mu_push: float = 1e3, obstacles=None, **effects) -> Scene:
+    """The minimal scene (experiments/scenes/minimal.toml) on a 9 x 9 grid with q = 2."""
+    eff = {"bending": {"mu_bend": 82.0}, "area": {"mu_area": 1e-3}, "push": {"mu_push": mu_push},
+           "volume": {"mu_vol": MU_VOL}, "tangential": {"mu_tan": 1e-3},
+           "rear": {"mu_rear": 100.0, "direction": [0.0, 0.0, 1.0]}}
+    eff.update(effects)
+    eff = {k: v for k, v in eff.items() if v is not None}
+    if obstacles is None:
+        obstacles = [{"position": [200.0, 200.0, -5.0], "tethered": False}]
+    return Scene.from_dict({"name": "hard", "membrane": {"n1": 9, "n2": 9, "x_max": L, "q": 2,
+                                                         "initial": {"shape": "flat", "L2": L}},
+                            "effects": eff, "obstacles": obstacles})
+
+
+def relax(run):
+    optimizer = PreconditionedLBFGS([run.membrane.control_points], max_iter=SETTINGS.max_inner, grad_tol=1e-8)
+    return solve(run.problem, optimizer, SETTINGS)
+
+
+def pressure_force(membrane) -> float:
+    """mu_vol int n_z dsigma (pN): the z force of the pressure on the current shape."""
+    with torch.no_grad():
+        geo = membrane()
+        return MU_VOL * float((geo.normals[:, 2] * geo.weights).sum())
+
+
+# ---------------------------------------------------------------------- 1. stiff penalties
+def _penetrations(mus):
+    depth = []
+    for mu in mus:
+        run = build(minimal_scene(mu_push=mu))
+        summary = relax(run)
+        assert summary.converged, (mu, summary.reason)
+        forces = run.problem.obstacle_forces()
+        push, d = float(forces["push"][0]), float(forces["distance"][0])
+        # force balance: the obstacle holds the whole pressure load (the pressure pushes along -n = -z)
+        assert push == pytest.approx(pressure_force(run.membrane), rel=1e-3), mu
+        assert push == pytest.approx(MU_VOL * L * L, rel=0.02), mu
+        assert d < 0 and -d == pytest.approx(push / (2 * mu), rel=1e-9)  # d_- = F / (2 mu_push)
+        depth.append(-d)
+    slope = np.polyfit(np.log(mus), np.log(depth), 1)[0]
+    assert slope == pytest.approx(-1.0, abs=0.02), (mus, depth)
+
+
+@pytest.mark.slow
+def test_stiff_penalties_penetration_shrinks_as_one_over_mu():
+    _penetrations([1e0, 1e2])
+
+
+@pytest.mark.slow
+def test_stiff_penalties_up_to_1e6():
+    _penetrations([1e0, 1e2, 1e4, 1e6])
+
+
+# ---------------------------------------------------------------------- 2. obstacle on the surface
+def _on_surface_points(membrane):
+    g = membrane.grid
+    with torch.no_grad():
+        quad = membrane().points[37].clone()
+    f64 = dict(dtype=torch.float64)
+    return {
+        "quadrature point": quad,
+        "element edge": torch.tensor([2.5 * g.h1, 3 * g.h2, 0.0], **f64),
+        "diagonal edge": torch.tensor([2.5 * g.h1, 3.5 * g.h2, 0.0], **f64),
+        "control vertex": torch.tensor([3 * g.h1, 4 * g.h2, 0.0], **f64),
+        "seam x = 0": torch.tensor([0.0, 200.0, 0.0], **f64),
+        "seam x = x_max": torch.tensor([L, 200.0, 0.0], **f64),
+    }
+
+
+@pytest.mark.parametrize("method", ["grid", "exact"])
+@pytest.mark.parametrize("where", ["quadrature point", "element edge", "diagonal edge", "control vertex",
+                                   "seam x = 0", "seam x = x_max"])
+def test_obstacle_exactly_on_the_surface(where, method):
+    membrane = Membrane(9, 9, L, L, q=2)
+    point = _on_surface_points(membrane)[where]
+    d = membrane.signed_distance(point[None], method=method)
+    assert float(d.detach()) == pytest.approx(0.0, abs=1e-12)
+    (grad,) = torch.autograd.grad(d.sum(), membrane.control_points, retain_graph=True)
+    assert torch.isfinite(grad).all()
+    # a rigid translation by dz moves d by dz (n = +z on the flat sheet): sum of dd/dX_z is 1, of dd/dX_x,y is 0
+    total = grad.reshape(-1, 3).sum(0)
+    torch.testing.assert_close(total, torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64), atol=1e-9, rtol=0)
+    # the penalties have a zero gradient at d = 0 (d_-^2 and d_+^2), not NaN
+    inputs = EnergyInputs(geometry=None, distances=d, tethered=torch.ones(1, dtype=torch.bool))
+    energy = Push(1e6)(inputs) + Tether(1.0, 10.0)(inputs)
+    (grad_e,) = torch.autograd.grad(energy, membrane.control_points)
+    assert float(energy.detach()) == 0.0 and torch.count_nonzero(grad_e) == 0
+
+
+@pytest.mark.slow
+def test_obstacle_on_the_surface_in_a_solve():
+    """d = 0 at the start of a solve (on the seam and at a control vertex): it converges to the force balance."""
+    obstacles = [{"position": [0.0, 200.0, 0.0], "tethered": False},
+                 {"position": [200.0, 200.0, 0.0], "tethered": False}]
+    run = build(minimal_scene(obstacles=obstacles))
+    summary = relax(run)
+    assert summary.converged, summary.reason
+    push = run.problem.obstacle_forces()["push"]
+    assert float(push.sum()) == pytest.approx(pressure_force(run.membrane), rel=1e-3)
+    assert float(push.min()) > 0.2 * float(push.sum())  # both obstacles carry load
+
+
+def test_exact_distance_on_the_rear_edge_has_the_translation_gradient():
+    membrane = Membrane(9, 9, L, L, q=2)
+    d = membrane.signed_distance(torch.tensor([[100.0, 0.0, 0.0]], dtype=torch.float64), method="exact")
+    (grad,) = torch.autograd.grad(d.sum(), membrane.control_points)
+    assert float(grad[..., 2].sum()) == pytest.approx(1.0, abs=1e-9)
+
+
+# ---------------------------------------------------------------------- 3. optimizer faults on a membrane
+def _relaxing_problem():
+    run = build(minimal_scene())
+    run.problem.set_friction_reference()
+    run.problem.freeze()
+    run.problem.closure()
+    return run
+
+
+def test_nan_trial_points_on_a_membrane_are_never_accepted():
+    run = _relaxing_problem()
+    x = run.membrane.control_points
+    accepted_floor = -2.0  # nm; unconstrained, the pressure drives the sheet to about z = -5
+
+    def closure():
+        total, parts = run.problem.closure()
+        if float(x.detach()[..., 2].min()) < accepted_floor:
+            return total * math.nan, {k: v * math.nan for k, v in parts.items()}
+        return total, parts
+
+    start = float(run.problem()[0])
+    optimizer = PreconditionedLBFGS([x], max_iter=10)
+    optimizer.set_preconditioner(run.problem.preconditioner())
+    res = optimizer.step(closure)
+    assert math.isfinite(res.energy) and res.energy < start
+    assert torch.isfinite(x).all() and float(x.detach()[..., 2].min()) >= accepted_floor
+    assert float(run.problem()[0]) == pytest.approx(res.energy, rel=1e-12)
+
+
+def test_raising_closure_on_a_membrane_restores_an_accepted_point():
+    run = _relaxing_problem()
+    x = run.membrane.control_points
+    calls = {"n": 0}
+    accepted = []
+
+    def closure():
+        calls["n"] += 1
+        if calls["n"] == 6:
+            raise RuntimeError("injected fault")
+        out = run.problem.closure()
+        accepted.append((x.detach().clone(), float(out[0])))
+        return out
+
+    start = float(run.problem()[0])
+    with pytest.raises(RuntimeError, match="injected"):
+        PreconditionedLBFGS([x], max_iter=40).step(closure)
+    energy = float(run.problem()[0])
+    assert energy <= start
+    # the restored point is one of the points evaluated before the fault (a start or an accepted step)
+    assert any(torch.equal(x.detach(), p) for p, _ in accepted)
+
+
+def test_zero_gradient_on_a_flat_sheet_returns_at_once():
+    membrane = Membrane(9, 9, L, L, q=2)
+    area = float(membrane.area())
+    problem = QuasistaticProblem(membrane, {"bending": Bending(82.0), "area": AreaGlobal(1e-3, area)})
+    start = membrane.control_points.detach().clone()
+    res = PreconditionedLBFGS([membrane.control_points]).step(problem.closure)
+    assert res.converged and res.iterations == 0 and res.evaluations == 1 and res.energy == 0.0
+    assert torch.equal(membrane.control_points.detach(), start)
+
+
+# ---------------------------------------------------------------------- 4. no or far obstacles
+def test_no_obstacles_flat_sheet_is_a_minimum():
+    run = build(minimal_scene(push=None, volume=None))
+    summary = relax(run)
+    assert summary.converged and summary.outer_iterations == 0, summary.reason
+    total, _ = run.problem()
+    assert float(total) == pytest.approx(0.0, abs=1e-12)
+
+
+def test_empty_obstacle_set_with_push_and_tether():
+    membrane = Membrane(9, 9, L, L, q=2)
+    obstacles = Obstacles(torch.zeros(0, 3, dtype=torch.float64))
+    problem = QuasistaticProblem(membrane, {"bending": Bending(82.0), "push": Push(1e3), "tether": Tether(1.0, 10.0)},
+                                 obstacles)
+    summary = solve(problem, PreconditionedLBFGS([membrane.control_points]), SETTINGS)
+    assert summary.converged, summary.reason
+    total, parts = problem()
+    assert float(parts["push"]) == 0.0 and float(parts["tether"]) == 0.0 and float(total) == 0.0
+
+
+def test_obstacles_far_from_the_membrane_exert_no_force():
+    far = [{"position": [200.0, 200.0, -1e4], "tethered": False},
+           {"position": [0.0, 100.0, -1e4], "tethered": False},
+           {"position": [123.0, 1e4, -1e4], "tethered": False}]
+    run = build(minimal_scene(volume=None, obstacles=far))
+    start = run.membrane.control_points.detach().clone()
+    summary = relax(run)
+    assert summary.converged and summary.iterations == 0, summary.reason  # the first freeze counts one outer pass
+    assert torch.equal(run.membrane.control_points.detach(), start)
+    forces = run.problem.obstacle_forces()
+    assert torch.count_nonzero(forces["push"]) == 0 and torch.count_nonzero(forces["tether"]) == 0
+    assert float(forces["distance"].min()) >= 1e4 - 1e-6
+    _, parts = run.problem()
+    assert float(parts["push"]) == 0.0
+
+
+# ---------------------------------------------------------------------- 5. all tethers broken
+@pytest.mark.slow
+def test_all_tethers_break_in_one_step_and_the_run_continues():
+    """Four tethered obstacles move down 3 nm, then 27 nm more; a fixed untethered one holds the sheet up."""
+    moves = {"kind": "piecewise_velocity", "times": [0.0, 0.1], "velocities": [[0.0, 0.0, -30.0], [0.0, 0.0, -270.0]]}
+    tethered = [{"position": [x, y, 0.0], "tethered": True, "motion": moves}
+                for x, y in ((0.0, 200.0), (100.0, 120.0), (200.0, 280.0), (300.0, 200.0))]
+    anchor = [{"position": [200.0, 200.0, 0.0], "tethered": False}]
+    scene = minimal_scene(obstacles=tethered + anchor, volume=None, tether={"mu_tether": 0.1, "f_max": 0.5})
+    run = build(scene)
+    records = list(simulate(run.problem, run.motion, t_end=0.3, dt=0.1, settings=SETTINGS, refine_events=False))
+    assert all(r.converged for r in records), [r.reason for r in records]
+    assert all(math.isfinite(r.energy) and all(map(math.isfinite, r.parts.values())) for r in records)
+    assert records[1].tethered == 4 and records[1].ruptures == []
+    assert records[1].parts["tether"] > 0 and records[1].parts["bending"] > 0  # the tethers deform the sheet
+    assert sorted(records[2].ruptures) == [0, 1, 2, 3]  # all at once, each recorded once
+    assert records[2].tethered == 0 and records[3].tethered == 0 and records[3].ruptures == []
+    # with no tether left the sheet relaxes back to a flat minimum: no force on any obstacle, no bending
+    for rec in records[2:]:
+        assert max(abs(f) for f in rec.obstacle_forces) < 1e-6
+        assert rec.parts["tether"] == 0.0
+        assert rec.parts["bending"] < 1e-6 * records[1].parts["bending"]
+
+
+# ---------------------------------------------------------------------- 6. aspect ratios, smallest grid
+def _ripple_bending(amplitude, wavelength, length, mu_bend=82.0, n=20001):
+    """Exact 2 mu int H^2 dsigma of z = A sin(2 pi u / wavelength) over u in [0, wavelength], times length."""
+    k = 2 * math.pi / wavelength
+    u = np.linspace(0.0, wavelength, n)
+    zp, zpp = amplitude * k * np.cos(k * u), -amplitude * k**2 * np.sin(k * u)
+    h = zpp / (2 * (1 + zp**2) ** 1.5)
+    integrand = 2 * mu_bend * h**2 * np.sqrt(1 + zp**2)
+    return float(np.trapezoid(integrand, u)) * length
+
+
+@pytest.mark.parametrize("n1, n2, along", [(33, 3, "s1"), (3, 33, "s2")])
+def test_extreme_aspect_ratio_ripple(n1, n2, along):
+    amplitude = 10.0  # nm, wavelength 400 nm
+
+    def fn(s1, s2):
+        u = s1 if along == "s1" else s2
+        return torch.stack([s1, s2, amplitude * torch.sin(2 * math.pi * u / L)], -1)
+
+    membrane = Membrane.fit(fn, n1, n2, L, L, q=2)
+    geo = membrane()
+    exact = _ripple_bending(amplitude, L, L)
+    bending = Bending(82.0)(geo)
+    assert float(bending) == pytest.approx(exact, rel=0.02)
+    (grad,) = torch.autograd.grad(bending, membrane.control_points)
+    assert torch.isfinite(grad).all()
+    assert float(geo.area_element.min()) > 0.5 * float(geo.area_element.max())
+
+
+@pytest.mark.parametrize("n1, n2", [(3, 2), (3, 33), (33, 3)])
+def test_small_and_thin_grids_reproduce_a_tilted_plane(n1, n2):
+    """Box splines reproduce linear functions: area, normal and H = 0 are exact on every grid."""
+    slope = 0.3
+
+    def fn(s1, s2):
+        return torch.stack([s1, s2, slope * s2], -1)
+
+    membrane = Membrane.fit(fn, n1, n2, L, L, q=2)
+    geo = membrane()
+    assert float(geo.area) == pytest.approx(L * L * math.sqrt(1 + slope**2), rel=1e-10)
+    normal = torch.tensor([0.0, -slope, 1.0], dtype=torch.float64) / math.sqrt(1 + slope**2)
+    torch.testing.assert_close(geo.normals, normal.expand_as(geo.normals), atol=1e-10, rtol=0)
+    assert float(geo.mean_curvature.abs().max()) < 1e-12
+    d = membrane.signed_distance(torch.tensor([[L / 2, L / 2, slope * L / 2 - 7.0]], dtype=torch.float64),
+                                 method="exact")
+    assert float(d) == pytest.approx(7.0 / math.sqrt(1 + slope**2), rel=1e-9)
+    energy = Bending(82.0)(geo) + AreaGlobal(1e-3, 0.9 * L * L)(geo)
+    (grad,) = torch.autograd.grad(energy, membrane.control_points)
+    assert torch.isfinite(grad).all()
+
+
+def test_smallest_grid_cylinder_is_finite_but_unresolved():
+    """n1 = 3 has two cells per period: a cosine profile cannot be resolved, but stays finite and regular."""
+    amplitude = 0.2 * L / (2 * math.pi)  # nm, a shallow half-tube profile
+
+    def fn(s1, s2):
+        return torch.stack([s1, s2, amplitude * (1 - torch.cos(2 * math.pi * s1 / L))], -1)
+
+    membrane = Membrane.fit(fn, 3, 2, L, L, q=2)
+    geo = membrane()
+    bending = Bending(82.0)(geo)
+    (grad,) = torch.autograd.grad(bending, membrane.control_points)
+    assert math.isfinite(float(bending)) and torch.isfinite(grad).all()
+    assert float(geo.area_element.min()) > 0
+
+
+# ---------------------------------------------------------------------- 7. degenerate area elements
+def _collapsed(eps: float, bumps: bool = True) -> Membrane:
+    """Control rows j = 2..8 squeezed to y = 150 + eps j: sqrt(a) -> 0 in the band."""
+    membrane = Membrane(9, 9, L, L, q=2)
+    x = membrane.control_points.detach().clone()
+    x[:, 2:9, 1] = 150.0 + eps * torch.arange(7, dtype=torch.float64)
+    if bumps:
+        x[:, 2:9, 2] = torch.sin(0.7 * torch.arange(8, dtype=torch.float64))[:, None]
+    return membrane.like(x)
+
+
+def test_nearly_degenerate_elements_give_finite_energies_and_a_safe_solver():
+    """sqrt(a) ~ 1e-14: no error, no regularization; energies are finite (huge) and the solver never accepts NaN."""
+    membrane = _collapsed(1e-12)
+    geo = membrane()
+    assert float(geo.area_element.min()) < 1e-12
+    problem = QuasistaticProblem(membrane, {"bending": Bending(82.0), "area": AreaGlobal(1e-3, L * L)})
+    total, parts = problem()
+    assert math.isfinite(float(total)) and float(parts["bending"]) > 1e6  # H ~ 1 / sqrt(a)
+    start = membrane.control_points.detach().clone()
+    res = PreconditionedLBFGS([membrane.control_points], max_iter=20).step(problem.closure)
+    assert math.isfinite(res.energy) and res.energy <= res.energy_start
+    assert torch.isfinite(membrane.control_points).all()
+    if not res.converged and "line search failed" in res.reason:
+        assert torch.equal(membrane.control_points.detach(), start)
+
+
+def test_flat_collapsed_band_recovers():
+    """A planar band with sqrt(a) ~ 1e-16 (rounding): H = 0 there, and the area penalty re-expands it."""
+    membrane = _collapsed(0.0, bumps=False)
+    assert float(membrane().area_element.min()) < 1e-15
+    problem = QuasistaticProblem(membrane, {"bending": Bending(82.0), "area": AreaGlobal(1e-3, L * L)})
+    res = PreconditionedLBFGS([membrane.control_points], max_iter=50).step(problem.closure)
+    assert res.converged, res.reason
+    assert float(membrane.area()) == pytest.approx(L * L, rel=1e-6)
+
+
+def test_exactly_degenerate_elements_raise_a_named_error():
+    """sqrt(a) = 0 exactly (all control points on one line y = 0): the normal is 0/0, bending is NaN, and
+    the optimizer refuses the start with a FloatingPointError naming the term."""
+    membrane = Membrane(9, 9, L, L, q=2)
+    x = membrane.control_points.detach().clone()
+    x[..., 1] = 0.0
+    membrane = membrane.like(x)
+    assert float(membrane().area_element.max()) == 0.0
+    problem = QuasistaticProblem(membrane, {"bending": Bending(82.0), "area": AreaGlobal(1e-3, L * L)})
+    with pytest.raises(FloatingPointError, match="bending"):
+        PreconditionedLBFGS([membrane.control_points]).step(problem.closure)
+
+
+# ---------------------------------------------------------------------- 8. thousands of obstacles
+def test_thousands_of_obstacles_match_the_plain_loop():
+    membrane = Membrane(9, 9, L, L, q=2)
+    gen = torch.Generator().manual_seed(7)
+    m = 2000
+    pts = torch.rand(m, 3, generator=gen, dtype=torch.float64) * torch.tensor([L, L, 40.0]) - torch.tensor([0, 0, 20.0])
+    pts[:100, 0] = torch.tensor([0.0, L]).repeat(50)  # on the seam, both sides
+    pts[100:150, 0] = L + pts[100:150, 0] * 1e-3  # just past the seam
+    pts[150:200, 0] = -pts[150:200, 0] * 1e-3
+    geo = membrane()
+    d = membrane.signed_distance(pts, geometry=geo)
+    assert torch.isfinite(d).all()
+    subset = torch.cat([torch.arange(0, 200, 5), torch.arange(200, m, 97)])
+    ref = distance.reference_signed_distance(geo.points.detach(), geo.normals.detach(), pts[subset], L)
+    torch.testing.assert_close(d.detach()[subset], ref, atol=1e-10, rtol=0)
+    exact = membrane.signed_distance(pts, method="exact")
+    torch.testing.assert_close(exact.detach(), -pts[:, 2], atol=1e-9, rtol=0)  # flat sheet: d = -z
+
+
+def test_thousands_of_obstacles_in_the_energy():
+    membrane = Membrane(9, 9, L, L, q=2)
+    gen = torch.Generator().manual_seed(8)
+    m = 2000
+    pts = torch.rand(m, 3, generator=gen, dtype=torch.float64) * torch.tensor([L, L, 10.0]) - torch.tensor([0, 0, 5.0])
+    pts[:50, 0] = 0.0
+    tethered = torch.rand(m, generator=gen) < 0.7
+    obstacles = Obstacles(pts, tethered)
+    tether = Tether(0.1, 10.0)
+    problem = QuasistaticProblem(membrane, {"bending": Bending(82.0), "push": Push(1e3), "tether": tether},
+                                 obstacles)
+    problem.freeze()
+    total, parts = problem.closure()
+    d = -pts[:, 2]  # flat sheet
+    assert float(parts["push"]) == pytest.approx(float((1e3 * d.clamp(max=0) ** 2).sum()), rel=1e-10)
+    want = (0.5 * 0.1 * d.clamp(min=0) ** 2)[tethered].sum()
+    assert float(parts["tether"]) == pytest.approx(float(want), rel=1e-10)
+    assert torch.isfinite(membrane.control_points.grad).all()
+    # net z force on the sheet equals the sum of obstacle forces (translation): dE/dz summed = sum of -F_i
+    forces = problem.obstacle_forces()
+    net = float(membrane.control_points.grad[..., 2].sum())
+    assert net == pytest.approx(float((forces["tether"] - forces["push"]).sum()), rel=1e-9)

@@ -4,4 +4,5 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 OUT="${1:-runs/main}"
-.venv/bin/python experiments/fit_reference_surfaces.py --out "$OUT"
+.venv/bin/python experiments/fit_reference_surfaces.py --out "$OUT/reference"
+.venv/bin/torchmembrane run experiments/scenes/minimal.toml --out "$OUT/minimal"

@@ -135,3 +135,27 @@ def test_parts_do_not_depend_on_the_other_terms():
         assert set(reduced) == set(full) - {EFFECTS[effect][1]}
         for name, value in reduced.items():
             assert torch.equal(value, full[name]), (effect, name)
+
+
+def test_no_second_derivatives_without_a_curvature_term():
+    """Without Bending the problem asks the membrane for first-order geometry only."""
+    from torchmembrane.simulation.build import build as _build
+    from torchmembrane.simulation.scene import Scene as _Scene, load_scene as _load
+    from pathlib import Path as _Path
+
+    data = _load(_Path(__file__).resolve().parents[1] / "experiments" / "scenes" / "minimal.toml").to_dict()
+    data["membrane"].update(n1=9, n2=9, q=2)
+    with_bending = _build(_Scene.from_dict(data)).problem
+    assert with_bending.second_order
+    del data["effects"]["bending"]
+    problem = _build(_Scene.from_dict(data)).problem
+    assert not problem.second_order
+    geo = problem.membrane(second_order=problem.second_order)
+    assert geo.mean_curvature is None and geo.r11 is None and geo.second_form is None
+    full = problem.membrane()
+    import torch as _torch
+    _torch.testing.assert_close(geo.points, full.points)
+    _torch.testing.assert_close(geo.normals, full.normals)
+    problem.set_friction_reference()
+    total, parts = problem()
+    assert _torch.isfinite(total) and "bending" not in parts

@@ -187,28 +187,37 @@ class Membrane(nn.Module):
         return scipy.sparse.csr_matrix((vals, (rows, cols)), shape=(6 * n, self.grid.num_control))
 
     # ------------------------------------------------------------------ forward
-    def _derivatives(self) -> torch.Tensor:
-        """(6, N, 3) periodic part D of r and its derivatives at the quadrature points."""
+    def _derivatives(self, second_order: bool = True) -> torch.Tensor:
+        """(6, N, 3) periodic part D of r and its derivatives at the quadrature points.
+
+        With ``second_order=False`` only (3, N, 3): r, r_1, r_2 (half the products).
+        """
         y = self.periodic_part()
         n = self.num_points
+        k = 6 if second_order else 3
         if self.backend == "sparse":
-            return _SparseProduct.apply(self._matrix, self._matrix_t, y).reshape(6, n, 3)
+            return _SparseProduct.apply(self._matrix, self._matrix_t, y).reshape(6, n, 3)[:k]
         e = self._index.shape[2]
+        p = self._phi.shape[1] // 6
         g = y[self._index].reshape(2, 12, 3 * e)  # (2, 12, 3 E_c)
-        out = torch.matmul(self._phi, g)  # (2, 6 P, 3 E_c)
-        return out.reshape(2, 6, -1, e, 3).transpose(0, 1).reshape(6, n, 3)
+        out = torch.matmul(self._phi[:, : k * p], g)  # (2, k P, 3 E_c)
+        return out.reshape(2, k, -1, e, 3).transpose(0, 1).reshape(k, n, 3)
 
     def _with_affine(self, derivs: torch.Tensor, s1: torch.Tensor):
-        """Add (s1, 0, 0) to r and e_x to r_1: the six (M, 3) tensors."""
+        """Add (s1, 0, 0) to r and e_x to r_1: the six (or three) (M, 3) tensors."""
         r, r1, *rest = derivs.unbind(0)
         zeros = torch.zeros_like(s1)
         r = r + torch.stack([s1, zeros, zeros], dim=-1)
         r1 = r1 + torch.tensor([1.0, 0.0, 0.0], dtype=r1.dtype, device=r1.device)
         return (r, r1, *rest)
 
-    def forward(self) -> Geometry:
-        """Geometry at the quadrature points (N of them, ordered orientation, point, cell)."""
-        return self.geometry_from_periodic(self._derivatives())
+    def forward(self, second_order: bool = True) -> Geometry:
+        """Geometry at the quadrature points (N of them, ordered orientation, point, cell).
+
+        ``second_order=False`` skips the second derivatives and everything built on them
+        (second form, curvatures: None) for terms that need positions and normals only.
+        """
+        return self.geometry_from_periodic(self._derivatives(second_order))
 
     def geometry_from_periodic(self, derivs: torch.Tensor) -> Geometry:
         """Geometry at the quadrature points from the periodic part D (6, N, 3) of r and its derivatives.

@@ -26,9 +26,12 @@ class Bending(nn.Module):
         self.mu_bend = _checks.positive("mu_bend", mu_bend)
 
     requires = frozenset()
+    needs_second_derivatives = True
 
     def forward(self, inputs: Geometry | EnergyInputs) -> torch.Tensor:
         geometry = geometry_of(inputs)
+        if geometry.mean_curvature is None:
+            raise ValueError("Bending needs the curvature: evaluate the membrane with second_order=True")
         return integrate(bending_density(geometry.mean_curvature, self.mu_bend), geometry.weights)
 
     def extra_repr(self) -> str:

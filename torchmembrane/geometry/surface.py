@@ -13,7 +13,8 @@ Conventions (lengths in nm):
                  K = k1 k2 = det b / det a, and k1 <= k2.  Units 1/nm, 1/nm^2.
     weights      quadrature weights including the area element: sum(weights) = area (nm^2).
 
-All fields except ``weights`` are pointwise values.
+All fields except ``weights`` are pointwise values.  A first-order Geometry
+(``membrane(second_order=False)``) has None for r11, r12, r22, second_form and the curvatures.
 """
 from __future__ import annotations
 
@@ -81,20 +82,28 @@ def geometry_from_derivatives(derivs: torch.Tensor, params: torch.Tensor, param_
     """Geometry from the position and its derivatives.
 
     Args:
-        derivs: six (N, 3) tensors (or a (6, N, 3) tensor) r, r_1, r_2, r_11, r_12, r_22.
+        derivs: six (N, 3) tensors (or a (6, N, 3) tensor) r, r_1, r_2, r_11, r_12, r_22, or
+            only the first three, in which case the second-order fields are None.
         params: (N, 2) parameter coordinates.
         param_weights: (N,) parameter-space weights (nm^2 for areas, nm for lines).
 
     Returns:
         Geometry with ``weights = param_weights * sqrt(a)``.
     """
-    r, r1, r2, r11, r12, r22 = derivs
+    r, r1, r2, *second = derivs
     cross = torch.linalg.cross(r1, r2, dim=-1)  # (N, 3)
     jac = torch.linalg.vector_norm(cross, dim=-1)  # (N,) sqrt(a)
     n = cross / jac[:, None]
     a11 = (r1 * r1).sum(-1)
     a12 = (r1 * r2).sum(-1)
     a22 = (r2 * r2).sum(-1)
+    metric = torch.stack([torch.stack([a11, a12], -1), torch.stack([a12, a22], -1)], -2)
+    first = dict(params=params, points=r, r1=r1, r2=r2, normals=n, metric=metric, area_element=jac,
+                 weights=param_weights * jac)
+    if not second:  # first order only: no second form, no curvatures
+        return Geometry(**first, r11=None, r12=None, r22=None, second_form=None, mean_curvature=None,
+                        gaussian_curvature=None, k1=None, k2=None)
+    r11, r12, r22 = second
     b11 = (r11 * n).sum(-1)
     b12 = (r12 * n).sum(-1)
     b22 = (r22 * n).sum(-1)
@@ -102,23 +111,6 @@ def geometry_from_derivatives(derivs: torch.Tensor, params: torch.Tensor, param_
     mean = -(a22 * b11 - 2 * a12 * b12 + a11 * b22) / (2 * det_a)
     gauss = (b11 * b22 - b12**2) / det_a
     root = _safe_sqrt(mean**2 - gauss)
-    metric = torch.stack([torch.stack([a11, a12], -1), torch.stack([a12, a22], -1)], -2)
-    second = torch.stack([torch.stack([b11, b12], -1), torch.stack([b12, b22], -1)], -2)
-    return Geometry(
-        params=params,
-        points=r,
-        r1=r1,
-        r2=r2,
-        r11=r11,
-        r12=r12,
-        r22=r22,
-        normals=n,
-        metric=metric,
-        second_form=second,
-        area_element=jac,
-        weights=param_weights * jac,
-        mean_curvature=mean,
-        gaussian_curvature=gauss,
-        k1=mean - root,
-        k2=mean + root,
-    )
+    second_form = torch.stack([torch.stack([b11, b12], -1), torch.stack([b12, b22], -1)], -2)
+    return Geometry(**first, r11=r11, r12=r12, r22=r22, second_form=second_form, mean_curvature=mean,
+                    gaussian_curvature=gauss, k1=mean - root, k2=mean + root)

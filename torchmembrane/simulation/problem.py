@@ -80,6 +80,8 @@ class QuasistaticProblem(nn.Module):
         self.frozen_geometry: Geometry | None = None
         self.frozen_boundary = None
         self.counts = collections.Counter()  # evaluations of each term and of each input
+        #: second derivatives (and curvatures) only when a term needs them
+        self.second_order = any(getattr(t, "needs_second_derivatives", False) for t in self.energy.terms.values())
 
     # ------------------------------------------------------------ frozen state
     @property
@@ -97,7 +99,7 @@ class QuasistaticProblem(nn.Module):
                 s = torch.zeros(0, 2, dtype=pts.dtype, device=pts.device)
                 images = pts
             else:
-                geo = mem()
+                geo = mem(second_order=False)
                 near = _distance.nearest_grid_point(geo.points, geo.params, pts, mem.grid.num_cells, float(mem.grid.x_max))
                 shift = torch.zeros_like(pts)
                 shift[:, 0] = near.image.to(pts.dtype) * float(mem.grid.x_max)
@@ -116,7 +118,7 @@ class QuasistaticProblem(nn.Module):
         """
         with torch.no_grad():
             if "frozen_geometry" in self.requires:
-                self.frozen_geometry = self.membrane()
+                self.frozen_geometry = self.membrane(second_order=False)
             if "frozen_boundary" in self.requires:
                 self.frozen_boundary = self.membrane.boundary(self.points_per_cell)
         new = self.contacts()
@@ -134,7 +136,7 @@ class QuasistaticProblem(nn.Module):
     def set_friction_reference(self) -> None:
         """Make the current shape the reference of every TangentialFriction term."""
         with torch.no_grad():
-            geo = self.membrane()
+            geo = self.membrane(second_order=False)
         for term in self.energy.terms.values():
             if isinstance(term, TangentialFriction):
                 term.set_reference(geo)
@@ -174,7 +176,7 @@ class QuasistaticProblem(nn.Module):
 
     def forward(self) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """Total energy (pN nm) and its named parts at the current control points."""
-        geo = self.membrane()
+        geo = self.membrane(second_order=self.second_order)
         self.counts["geometry"] += 1
         for name in self.energy.terms:
             self.counts[name] += 1

@@ -19,7 +19,7 @@ from torch import nn
 
 from . import _checks
 from . import distance as _distance
-from .geometry.basis import ControlGrid, element_basis, point_basis, sparse_rows
+from .geometry.basis import ControlGrid, element_basis, point_basis, sparse_basis
 from .geometry.quadrature import RULES, Quadrature, make_rule
 from .geometry.surface import Geometry, geometry_from_derivatives
 
@@ -177,14 +177,7 @@ class Membrane(nn.Module):
         ``forward()``.  Built from the same tables as the element path; 12 non-zeros a row
         (fewer after merging repeated columns on the smallest grids).
         """
-        idx = self._index.cpu().numpy().transpose(0, 2, 1)  # (2, E, 12)
-        phi = self._phi.detach().cpu().double().numpy().reshape(2, 6, -1, 12)  # (2, 6, P, 12)
-        p, e = phi.shape[2], idx.shape[1]
-        index = np.broadcast_to(idx[:, None], (2, p, e, 12)).reshape(-1, 12)
-        values = np.broadcast_to(phi[:, :, :, None], (2, 6, p, e, 12)).transpose(1, 0, 2, 3, 4).reshape(6, -1, 12)
-        rows, cols, vals = sparse_rows(index, values, self.grid.num_control)
-        n = index.shape[0]
-        return scipy.sparse.csr_matrix((vals, (rows, cols)), shape=(6 * n, self.grid.num_control))
+        return sparse_basis(element_basis(self.grid, self.rule), self.grid.num_control)
 
     # ------------------------------------------------------------------ forward
     def _derivatives(self, second_order: bool = True) -> torch.Tensor:
@@ -355,14 +348,12 @@ class Membrane(nn.Module):
         basis = element_basis(grid, make_rule("gauss", q=1, order=fit_order))
         s = torch.as_tensor(basis.params)
         target = _call_surface(fn, s[:, 0], s[:, 1], "fn").numpy()
-        index = np.broadcast_to(basis.index[:, None], (2, basis.phi.shape[2]) + basis.index.shape[1:]).reshape(-1, 12)
-        values = np.broadcast_to(basis.phi[:, 0, :, None], (2, basis.phi.shape[2], basis.index.shape[1], 12))
-        values = values.reshape(-1, 12)
-        rows = np.repeat(np.arange(index.shape[0]), 12)
-        mat = scipy.sparse.csr_matrix((values.reshape(-1), (rows, index.reshape(-1))), shape=(index.shape[0], grid.num_control))
+        mat = sparse_basis(basis, grid.num_control, quantities=1)  # (N, C) values
         weighted = mat.T.multiply(basis.param_weights[None, :]).tocsr()
         normal = (weighted @ mat).tocsc()
-        rhs = weighted @ (target - np.stack([basis.params[:, 0], 0 * basis.params[:, 0], 0 * basis.params[:, 0]], -1))
+        affine = np.zeros_like(target)
+        affine[:, 0] = basis.params[:, 0]  # the (s1, 0, 0) part of r
+        rhs = weighted @ (target - affine)
         y = scipy.sparse.linalg.splu(normal).solve(rhs)
         control = torch.as_tensor(y.reshape(grid.shape + (3,)) + grid.offset())
         device = kwargs.pop("device", None)

@@ -24,6 +24,7 @@ import dataclasses
 import math
 
 import numpy as np
+import scipy.sparse
 import torch
 
 from . import boxspline
@@ -174,19 +175,20 @@ def point_basis(grid: ControlGrid, s: np.ndarray):
     return control_index(grid, i.astype(np.int64), j.astype(np.int64), orientation), phi
 
 
-def sparse_rows(index: np.ndarray, phi: np.ndarray, num_control: int):
-    """COO pieces (rows, cols, vals) of the stacked (6 M, C) matrix for ``point_basis`` output."""
-    m = index.shape[0]
-    rows = (np.arange(6)[:, None, None] * m + np.arange(m)[None, :, None]) + np.zeros_like(index)[None]
-    cols = np.broadcast_to(index[None], phi.shape)
-    return rows.reshape(-1), cols.reshape(-1), phi.reshape(-1)
+def sparse_basis(basis: ElementBasis, num_control: int, quantities: int = 6) -> scipy.sparse.csr_matrix:
+    """The stacked (quantities N, C) matrix of an element basis, in its point order (float64).
 
-
-def element_to_point_arrays(basis: ElementBasis):
-    """(index (N, 12), phi (6, N, 12)) of an element basis, in its point order."""
-    idx, phi = basis.index, basis.phi  # (2, E, 12), (2, 6, P, 12)
-    _, e, _ = idx.shape
-    p = phi.shape[2]
-    index = np.broadcast_to(idx[:, None], (2, p, e, 12)).reshape(-1, 12)
-    values = np.broadcast_to(phi[:, :, :, None], (2, 6, p, e, 12)).transpose(1, 0, 2, 3, 4).reshape(6, -1, 12)
-    return index, values
+    Row ``k N + i`` maps the periodic coefficients Y to quantity k (value, d1, d2, d11,
+    d12, d22) at point i; 12 non-zeros a row (repeated columns on the smallest grids are
+    summed).
+    """
+    idx, phi = basis.index, basis.phi[:, :quantities]  # (2, E, 12), (2, k, P, 12)
+    e, p = idx.shape[1], phi.shape[2]
+    index = np.broadcast_to(idx[:, None], (2, p, e, 12)).reshape(-1, 12)  # (N, 12)
+    values = np.broadcast_to(phi[:, :, :, None], (2, quantities, p, e, 12)).transpose(1, 0, 2, 3, 4)
+    values = values.reshape(quantities, -1, 12)  # (k, N, 12)
+    n = index.shape[0]
+    rows = np.broadcast_to(np.arange(quantities * n).reshape(quantities, n, 1), values.shape)
+    cols = np.broadcast_to(index[None], values.shape)
+    return scipy.sparse.csr_matrix((values.reshape(-1), (rows.reshape(-1), cols.reshape(-1))),
+                                   shape=(quantities * n, num_control))

@@ -122,7 +122,7 @@ class PreconditionedLBFGS(torch.optim.Optimizer):
             r = q / max(q.abs().max().item(), 1e-300)  # first step: unit max-norm move
         for (s, y, rho), a in zip(zip(s_list, y_list, rhos), reversed(alphas)):
             b = rho * torch.dot(y, r)
-            r.add_(s, alpha=(a - b).item())
+            r.add_(s * (a - b))  # tensor scalars: no device sync per pair
         return r
 
     # ----------------------------------------------------------- step

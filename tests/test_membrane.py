@@ -193,3 +193,30 @@ def test_flat_sheet_factory():
     sheet = FlatSheet(300.0, 200.0)
     mem = tm.Membrane.fit(sheet.fn, 7, 5, sheet.L1, sheet.L2)
     torch.testing.assert_close(mem.control_points, tm.Membrane(7, 5, 300.0, 200.0).control_points, atol=1e-9, rtol=0)
+
+
+def test_sheared_parametrization_gives_the_same_curvature():
+    """A non-orthogonal parametrization (a_12 != 0) of the sinusoidal sheet: x = s1 + 0.3 s2.
+
+    Periodicity in x makes the integral over the sheared parameter domain equal to the
+    sheet's, and H at a point depends on x only; every other test surface has a_12 = 0.
+    """
+    sheet = SinusoidalSheet()
+    k = 2 * math.pi / sheet.L1
+
+    def sheared(s1, s2):
+        x = s1 + 0.3 * s2
+        return torch.stack([x, s2, sheet.amplitude * torch.sin(k * x)], -1)
+
+    mem = tm.Membrane.fit(sheared, 33, 33, sheet.L1, sheet.L2, rule="radon7", q=1)
+    geo = mem()
+    assert geo.metric[:, 0, 1].abs().max() > 0.2  # really non-orthogonal
+    x = geo.points[:, 0]
+    f1 = sheet.amplitude * k * torch.cos(k * x)
+    f2 = -sheet.amplitude * k * k * torch.sin(k * x)
+    exact = -f2 / (2 * (1 + f1**2) ** 1.5)
+    # pointwise H is second order (3.4e-3 here, 8.4e-4 at n = 65); dropping the a_12 b_12
+    # term of H gives 9 %, and 20 % in the energy
+    assert (geo.mean_curvature - exact).abs().max() / exact.abs().max() < 5e-3
+    value = (geo.mean_curvature**2 * geo.weights).sum().item()
+    assert abs(value / sheet.willmore - 1) < 5e-5

@@ -77,7 +77,8 @@ def render(folder: Path | str, snapshots: int = 6) -> list[Path]:
         for i, f in enumerate(forces):
             ax.plot(t, f, label=f"obstacle {i}")
         ax.set_xlabel("time (s)")
-        ax.set_ylabel("force on the membrane (pN; > 0 pushes, < 0 tether pulls)")
+        ax.set_ylabel("force on the membrane (pN)")
+        ax.set_title("> 0: the obstacle pushes; < 0: its tether pulls", fontsize=9)
         ax.legend(fontsize=8)
         fig.tight_layout()
         paths.append(out / "forces.png")

@@ -123,7 +123,9 @@ def test_shipped_scenes_load():
     assert obstacle.position_at(1.0) == pytest.approx((200.0, 200.0, 15.0))
 
     model = load_scene(SCENES / "tethered_obstacles.toml")
-    assert model.effects.active == ("bending", "area", "area_local", "push", "tether", "pull", "rear", "tangential")
+    assert model.effects.active == ("bending", "area", "area_local", "push", "tether", "pull", "rear")
+    assert model.solver.coordinates == "normal" and model.solver.reparametrize is True
+    assert [o.f_max for o in model.obstacles] == [None, 8.0, 8.0, 8.0, 8.0]  # the pins hold more
     assert model.membrane.initial.shape == "hairpin" and model.membrane.L2 == 600.0
     assert (model.membrane.n1, model.membrane.n2) == (17, 25)
     assert len(model.obstacles) == 5 and all(o.tethered for o in model.obstacles)
@@ -149,12 +151,12 @@ def test_dict_round_trip():
         },
         "obstacles": [
             {"position": [1.0, 2.0, 3.0], "tethered": False, "motion": {"kind": "fixed"}},
-            {"position": [4.0, 5.0, 6.0], "tethered": True,
+            {"position": [4.0, 5.0, 6.0], "tethered": True, "f_max": 3.0,
              "motion": {"kind": "piecewise_velocity", "times": [0.0, 0.5], "velocities": [[1.0, 0.0, 0.0], [0.0, 2.0, 0.0]]}},
         ],
         "time": {"t_end": 1.0, "dt": 0.05, "refine_events": False},
         "solver": {"max_iter": 50, "grad_tol": 1e-5, "energy_tol": 0.0, "history": 5, "max_outer": 3,
-                   "fixed_point_tol": 1e-2},
+                   "fixed_point_tol": 1e-2, "coordinates": "normal", "reparametrize": True},
         "output": {"checkpoint_every": 1, "mesh_every": 2, "tensorboard": False, "figures": False},
         "filaments": {"polymerization": {"k_max": 50.0}, "capping": {"p_cap": 0.1}},
     }

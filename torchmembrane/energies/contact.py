@@ -28,9 +28,10 @@ def push_penalty(distances: torch.Tensor, mu_push: float) -> torch.Tensor:
     return mu_push * torch.clamp(distances, max=0.0) ** 2
 
 
-def tether_energy(distances: torch.Tensor, mu_tether: float, f_max: float) -> torch.Tensor:
-    """The capped spring k/2 min(d_+, F_max/k)^2 per obstacle (M,), pN nm."""
-    stretch = torch.clamp(distances, min=0.0, max=f_max / mu_tether)
+def tether_energy(distances: torch.Tensor, mu_tether: float, f_max: float | torch.Tensor) -> torch.Tensor:
+    """The capped spring k/2 min(d_+, F_max/k)^2 per obstacle (M,), pN nm; f_max a number or (M,)."""
+    cap = torch.as_tensor(f_max / mu_tether, dtype=distances.dtype, device=distances.device)
+    stretch = torch.minimum(torch.clamp(distances, min=0.0), cap)
     return 0.5 * mu_tether * stretch**2
 
 
@@ -82,24 +83,42 @@ class Tether(nn.Module):
     Args:
         mu_tether: spring constant k in pN/nm.
         f_max: force in pN at which a tether breaks; d_c = f_max / mu_tether.
+        limits: optional (M,) per-obstacle F_max in pN, overriding ``f_max`` (a buffer).
     """
 
     requires = frozenset({"distances", "tethered"})
 
-    def __init__(self, mu_tether: float, f_max: float):
+    def __init__(self, mu_tether: float, f_max: float, limits: torch.Tensor | None = None):
         super().__init__()
         self.mu_tether = _checks.positive("mu_tether", mu_tether)
         self.f_max = _checks.positive("f_max", f_max)
+        if limits is not None:
+            limits = torch.as_tensor(limits, dtype=torch.float64)
+            if limits.dim() != 1 or not bool(torch.isfinite(limits).all()) or not bool((limits > 0).all()):
+                raise ValueError("limits must be an (M,) tensor of positive finite forces in pN")
+        self.register_buffer("limits", torch.zeros(0, dtype=torch.float64) if limits is None else limits.clone())
 
     @property
     def breaking_distance(self) -> float:
-        """d_c = F_max / k in nm, where the spring force reaches F_max."""
+        """d_c = F_max / k in nm for the scene-wide F_max, where the spring force reaches it."""
         return self.f_max / self.mu_tether
+
+    def f_max_of(self, distances: torch.Tensor) -> torch.Tensor:
+        """F_max (M,) in pN of each obstacle: ``limits`` where given, else ``f_max``."""
+        if self.limits.numel():
+            if self.limits.shape != distances.shape:
+                raise ValueError(f"Tether has limits for {self.limits.numel()} obstacles but got {distances.numel()}")
+            return self.limits.to(distances)
+        return torch.full_like(distances, self.f_max)
+
+    def breaking_distances(self, distances: torch.Tensor) -> torch.Tensor:
+        """d_c (M,) in nm of each obstacle."""
+        return self.f_max_of(distances) / self.mu_tether
 
     def forward(self, inputs: EnergyInputs) -> torch.Tensor:
         d = _distances(inputs, "Tether")
         mask = _tether_mask(required(inputs, "tethered", "Tether"), d)
-        energy = tether_energy(d, self.mu_tether, self.f_max)
+        energy = tether_energy(d, self.mu_tether, self.f_max_of(d))
         return torch.where(mask, energy, torch.zeros_like(energy)).sum()
 
     def force(self, distances: torch.Tensor, tethered: torch.Tensor) -> torch.Tensor:
@@ -110,7 +129,7 @@ class Tether(nn.Module):
 
     def ruptured(self, distances: torch.Tensor, tethered: torch.Tensor) -> torch.Tensor:
         """(M,) bool: tethered obstacles whose tension exceeds F_max (to untether)."""
-        return self.force(distances, tethered) > self.f_max
+        return self.force(distances, tethered) > self.f_max_of(distances)
 
     def extra_repr(self) -> str:
         return f"mu_tether={self.mu_tether}, f_max={self.f_max}"

@@ -66,3 +66,50 @@ class TangentialFriction(nn.Module):
 
     def extra_repr(self) -> str:
         return f"mu_tan={self.mu_tan}"
+
+
+def symmetric_dirichlet_density(g: torch.Tensor, g0: torch.Tensor) -> torch.Tensor:
+    """tr(g0^-1 g) + tr(g^-1 g0) - 4 (N,) >= 0, zero iff g = g0; infinite as det g -> 0.
+
+    With G = g0^-1 g (eigenvalues l1, l2 > 0, the squared principal stretches) this is
+    l1 + l2 + 1/l1 + 1/l2 - 4, the symmetric Dirichlet energy of the map from the reference
+    parametrization: it penalizes stretching, compression and shear alike and has no dead
+    zone, unlike the local-area bounds.
+    """
+    return (torch.linalg.solve(g0, g).diagonal(dim1=-2, dim2=-1).sum(-1)
+            + torch.linalg.solve(g, g0).diagonal(dim1=-2, dim2=-1).sum(-1) - 4.0)
+
+
+class MeshRegularity(nn.Module):
+    """E_mesh = mu_mesh/2 int [tr(g0^-1 g) + tr(g^-1 g0) - 4] d sigma_0: keeps the parametrization regular.
+
+    A gauge fixing like :class:`TangentialFriction`, but elastic with respect to the
+    initial parametrization g0 instead of viscous with respect to the previous step, so
+    distortion cannot accumulate over a long run and an element can never collapse
+    (the density grows like 1/det g).  Its force has a normal part (a tension of order
+    mu_mesh times the distortion), so mu_mesh must be small against the physical
+    tension (see docs/model.md).  Units: mu_mesh in pN/nm.
+
+    Args:
+        mu_mesh: weight in pN/nm.
+        reference: the Geometry whose metric is g0 (usually the initial shape).
+    """
+
+    requires = frozenset()
+
+    def __init__(self, mu_mesh: float, reference: Geometry):
+        super().__init__()
+        self.mu_mesh = _checks.positive("mu_mesh", mu_mesh)
+        self.register_buffer("ref_metric", reference.metric.detach().clone())
+        self.register_buffer("ref_weights", reference.weights.detach().clone())
+
+    def forward(self, inputs: Geometry | EnergyInputs) -> torch.Tensor:
+        geometry = geometry_of(inputs)
+        if self.ref_metric.shape[0] != geometry.points.shape[0]:
+            raise ValueError(f"MeshRegularity has a reference of {self.ref_metric.shape[0]} points but the geometry "
+                             f"has {geometry.points.shape[0]}")
+        density = symmetric_dirichlet_density(geometry.metric, self.ref_metric)
+        return 0.5 * self.mu_mesh * integrate(density, self.ref_weights)
+
+    def extra_repr(self) -> str:
+        return f"mu_mesh={self.mu_mesh}"

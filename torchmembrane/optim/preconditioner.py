@@ -17,6 +17,7 @@ terms (the global area, the rear boundary) are left to the quasi-Newton updates.
 """
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 
 import numpy as np
@@ -92,16 +93,54 @@ def point_gram(grid, params: np.ndarray, weights: np.ndarray, directions: np.nda
     return scipy.sparse.coo_matrix((blocks.reshape(-1), (rows.reshape(-1), cols.reshape(-1))), shape=(n, n)).tocsc()
 
 
-def local_hessian_preconditioner(membrane, local_energy: Callable[[torch.Tensor], torch.Tensor], shift: float = 1e-6,
-                                 extra: list | None = None, low_rank: list | None = None
-                                 ) -> Callable[[torch.Tensor], torch.Tensor]:
-    """``apply(v) ~ H^{-1} v`` for flat control-point vectors, from the projected local Hessian.
+@dataclasses.dataclass(frozen=True)
+class HessianApproximation:
+    """A sparse PSD approximation P (3C, 3C) of the Hessian plus low-rank terms U U^T (U: (3C, r))."""
+
+    matrix: scipy.sparse.csc_matrix
+    low_rank: np.ndarray | None = None
+
+    def factorize(self, reference: torch.Tensor, shift: float = 1e-6,
+                  reduction: scipy.sparse.spmatrix | None = None) -> Callable[[torch.Tensor], torch.Tensor]:
+        """``apply(v) ~ (P + U U^T)^{-1} v`` by sparse LU and the Woodbury identity.
+
+        Args:
+            reference: a tensor whose dtype and device the results take.
+            shift: relative diagonal shift, times the mean diagonal of the matrix.
+            reduction: V (3C, n) when the unknowns are u with X = X_base + V u (e.g. normal
+                displacements): the matrix becomes V^T P V and U becomes V^T U.
+        """
+        mat, u = self.matrix, self.low_rank
+        if reduction is not None:
+            reduction = scipy.sparse.csc_matrix(reduction)
+            mat = (reduction.T @ mat @ reduction).tocsc()
+            u = None if u is None else reduction.T @ u
+        diag = mat.diagonal()
+        scale = float(np.mean(np.abs(diag))) if diag.size else 1.0
+        mat = mat + scipy.sparse.identity(mat.shape[0], format="csc") * (shift * max(scale, 1e-300))
+        lu = scipy.sparse.linalg.splu(mat.tocsc())
+        if u is not None:
+            pu = lu.solve(u)  # P^{-1} U
+            core = np.linalg.inv(np.eye(u.shape[1]) + u.T @ pu)  # (r, r)
+
+        def apply(v: torch.Tensor) -> torch.Tensor:
+            x = lu.solve(v.detach().cpu().double().numpy())
+            if u is not None:
+                x = x - pu @ (core @ (u.T @ x))
+            return torch.as_tensor(x, dtype=reference.dtype, device=reference.device)
+
+        apply.matrix = mat  # for tests and diagnostics
+        return apply
+
+
+def local_hessian(membrane, local_energy: Callable[[torch.Tensor], torch.Tensor], extra: list | None = None,
+                  low_rank: list | None = None) -> HessianApproximation:
+    """The projected local Hessian (see the module docstring) plus ``extra`` and ``low_rank`` terms.
 
     Args:
         membrane: the Membrane (element backend).
         local_energy: maps the periodic derivatives D (6, N, 3) (as ``membrane._derivatives()``)
             to the sum of the local energy terms.
-        shift: relative diagonal shift, times the mean diagonal of the assembled matrix.
         extra: further sparse (3C, 3C) PSD matrices to add (e.g. :func:`point_gram`).
         low_rank: vectors u (3C,) whose outer products u u^T are added, applied with the
             Woodbury identity (e.g. sqrt(2 mu_area) dA/dX for the global area penalty).
@@ -112,23 +151,14 @@ def local_hessian_preconditioner(membrane, local_energy: Callable[[torch.Tensor]
     mat = assemble(membrane, blocks)
     for m in extra or []:
         mat = mat + m
-    diag = mat.diagonal()
-    scale = float(np.mean(np.abs(diag))) if diag.size else 1.0
-    mat = mat + scipy.sparse.identity(mat.shape[0], format="csc") * (shift * max(scale, 1e-300))
-    lu = scipy.sparse.linalg.splu(mat.tocsc())
-    ref = membrane.control_points
-    if low_rank:
-        u = np.stack([v.detach().cpu().double().numpy() for v in low_rank], axis=1)  # (n, r)
-        pu = lu.solve(u)  # P^{-1} U
-        core = np.linalg.inv(np.eye(u.shape[1]) + u.T @ pu)  # (r, r)
-    else:
-        pu = core = None
+    u = np.stack([v.detach().cpu().double().numpy() for v in low_rank], axis=1) if low_rank else None
+    return HessianApproximation(mat.tocsc(), u)
 
-    def apply(v: torch.Tensor) -> torch.Tensor:
-        x = lu.solve(v.detach().cpu().double().numpy())
-        if pu is not None:
-            x = x - pu @ (core @ (u.T @ x))
-        return torch.as_tensor(x, dtype=ref.dtype, device=ref.device)
 
-    apply.matrix = mat  # for tests and diagnostics
-    return apply
+def local_hessian_preconditioner(membrane, local_energy: Callable[[torch.Tensor], torch.Tensor], shift: float = 1e-6,
+                                 extra: list | None = None, low_rank: list | None = None,
+                                 reduction: scipy.sparse.spmatrix | None = None,
+                                 ) -> Callable[[torch.Tensor], torch.Tensor]:
+    """``apply(v) ~ H^{-1} v``: :func:`local_hessian` factorized (see HessianApproximation.factorize)."""
+    approx = local_hessian(membrane, local_energy, extra=extra, low_rank=low_rank)
+    return approx.factorize(membrane.control_points, shift=shift, reduction=reduction)

@@ -12,11 +12,12 @@ import dataclasses
 import torch
 
 from .. import energies
-from ..energies.regularization import TangentialFriction
+from ..energies.regularization import MeshRegularity, TangentialFriction
 from ..membrane import Membrane
 from ..obstacles import Obstacles
 from .loop import SolverSettings
 from .problem import QuasistaticProblem
+from .remesh import Reparametrizer
 from .scene import Scene
 
 
@@ -31,6 +32,7 @@ class Run:
         motion: ``motion(t) -> (M, 3)`` obstacle positions, or None without obstacles.
         settings: solver settings.
         generator: the run's torch.Generator, seeded from the scene (for stochastic steps).
+        reparametrizer: the Reparametrizer of ``[solver] reparametrize``, or None.
     """
 
     scene: Scene
@@ -39,6 +41,7 @@ class Run:
     motion: object
     settings: SolverSettings
     generator: torch.Generator
+    reparametrizer: Reparametrizer | None = None
 
 
 def build_terms(scene: Scene, geometry) -> dict:
@@ -55,7 +58,11 @@ def build_terms(scene: Scene, geometry) -> dict:
     if eff.push is not None:
         terms["push"] = energies.Push(eff.push.mu_push)
     if eff.tether is not None:
-        terms["tether"] = energies.Tether(eff.tether.mu_tether, eff.tether.f_max)
+        limits = None
+        if any(o.f_max is not None for o in scene.obstacles):
+            limits = torch.tensor([eff.tether.f_max if o.f_max is None else o.f_max for o in scene.obstacles],
+                                  dtype=torch.float64)
+        terms["tether"] = energies.Tether(eff.tether.mu_tether, eff.tether.f_max, limits)
     if eff.pull is not None:
         terms["pull"] = energies.Pull(eff.pull.mu_pull)
     if eff.volume is not None:
@@ -64,6 +71,8 @@ def build_terms(scene: Scene, geometry) -> dict:
         terms["rear"] = energies.RearBoundary(eff.rear.mu_rear, eff.rear.direction)
     if eff.tangential is not None:
         terms["friction"] = TangentialFriction(eff.tangential.mu_tan)
+    if eff.mesh is not None:
+        terms["mesh"] = MeshRegularity(eff.mesh.mu_mesh, geometry)
     if not terms:
         raise ValueError(f"scene {scene.name!r} switches on no energy term")
     return terms
@@ -101,6 +110,7 @@ def build(scene: Scene, device: torch.device | str | None = None) -> Run:
             return torch.tensor(scene.obstacle_positions(t), dtype=dtype, device=membrane.control_points.device)
     s = scene.solver
     settings = SolverSettings(grad_tol=s.grad_tol, contact_tol=s.fixed_point_tol, max_outer=s.max_outer,
-                              max_inner=s.max_iter, history=s.history)
+                              max_inner=s.max_iter, history=s.history, coordinates=s.coordinates)
     generator = torch.Generator(device=membrane.control_points.device).manual_seed(scene.seed)
-    return Run(scene, membrane, problem, motion, settings, generator)
+    reparametrizer = Reparametrizer(geometry) if s.reparametrize else None
+    return Run(scene, membrane, problem, motion, settings, generator, reparametrizer)

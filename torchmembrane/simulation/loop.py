@@ -6,17 +6,25 @@ Per time step (paper section 2-3.1):
 2. :func:`solve` finds the local minimum near the previous shape.  Its outer loop is
    the fixed point M* -> argmin E(M*)[.]: every outer iteration freezes M* (for Pull
    and Volume) and re-projects the contact points, then runs the preconditioned
-   L-BFGS from there.  The tangential friction's reference is the shape at the start
-   of the solve (the previous step's), so each step minimises a well-posed energy.
-   It stops when the energy gradient is below ``grad_tol`` times the scene's force
-   scale and no contact point moved more than ``contact_tol``;
+   L-BFGS from there.  The unknowns (``settings.coordinates``, see
+   simulation.coordinates) are re-based at every outer iteration, so their directions
+   follow the shape; the preconditioner is built once per solve and mapped to the
+   re-based unknowns (a cheap sparse product and LU), and the quasi-Newton memory
+   starts afresh with it.  A tangential
+   friction's reference is the shape at the start of the solve.  The solve stops when
+   the largest gradient component is below ``grad_tol`` times the scene's force scale
+   (the inner L-BFGS stops there too) and no contact point moved more than
+   ``contact_tol``;
 3. tethers whose tension exceeds F_max break (all of them at once), the optimizer
    forgets its memory and the membrane flows on to the next local minimum; this
    repeats until no tether breaks.
 
 Every step yields a :class:`StepRecord`.  With ``refine_events`` the step is cut into
 ``refine_substeps`` while a tether is above ``refine_fraction`` of F_max, so the
-rupture time is resolved more finely than dt.
+rupture time is resolved more finely than dt, and into as many as it takes for the
+obstacle of an engaged tether (0 < d < d_c = F_max / k) to move at most d_c / 2 per
+step: a longer move can carry the descent past the cap, where the tether exerts no
+force, and break it although its equilibrium tension is below F_max.
 """
 from __future__ import annotations
 
@@ -29,7 +37,10 @@ import torch
 
 from .. import _checks
 from ..optim import PreconditionedLBFGS
+from .coordinates import ControlPointCoordinates, NormalCoordinates
 from .problem import QuasistaticProblem
+
+COORDINATES = {"normal": NormalCoordinates, "control_points": ControlPointCoordinates}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -42,15 +53,28 @@ class SolverSettings:
         max_outer: outer (fixed-point) iterations.
         max_inner: L-BFGS iterations per outer iteration.
         history: L-BFGS memory.
+        coordinates: the unknowns, ``"control_points"`` (free xyz control points, the
+            paper's formulation) or ``"normal"`` (normal displacements of the control
+            points, re-based every outer iteration; see simulation.coordinates).
+        predictor: before each step, move the membrane at every engaged tether (0 < d < d_c)
+            with its obstacle (``QuasistaticProblem.follow_engaged_tethers``).  Without it a
+            tether pulled 10 nm in one step starts the solve past its cap d_c = F_max / k,
+            where it exerts no force, and breaks at once although its equilibrium tension
+            is below F_max.  (A secant predictor for the whole shape was tried and dropped:
+            it extrapolated the soft modes of the free edges and broke pins at the reversal.)
     """
 
     grad_tol: float = 1e-4
-    contact_tol: float = 1e-3
+    contact_tol: float = 1e-2
     max_outer: int = 30
     max_inner: int = 40
     history: int = 10
+    coordinates: str = "control_points"
+    predictor: bool = True
 
     def __post_init__(self):
+        if self.coordinates not in COORDINATES:
+            raise ValueError(f"coordinates must be one of {sorted(COORDINATES)}, got {self.coordinates!r}")
         _checks.positive("grad_tol", self.grad_tol)
         _checks.positive("contact_tol", self.contact_tol)
         for name in ("max_outer", "max_inner", "history"):
@@ -116,27 +140,52 @@ def force_scale(problem: QuasistaticProblem) -> float:
     return scale
 
 
+def make_optimizer(problem: QuasistaticProblem, settings: SolverSettings):
+    """The unknowns of ``settings.coordinates`` and a PreconditionedLBFGS over them."""
+    coords = COORDINATES[settings.coordinates](problem.membrane)
+    optimizer = PreconditionedLBFGS([coords.parameter], history=settings.history,
+                                    max_iter=settings.max_inner, grad_tol=1e-8)
+    optimizer.coordinates = coords
+    return optimizer
+
+
 def solve(problem: QuasistaticProblem, optimizer: PreconditionedLBFGS, settings: SolverSettings) -> SolveSummary:
-    """Fixed-point iteration with inner preconditioned L-BFGS solves (see the module docstring)."""
+    """Fixed-point iteration with inner preconditioned L-BFGS solves (see the module docstring).
+
+    ``optimizer`` comes from :func:`make_optimizer` (its ``coordinates`` are the unknowns).
+    """
     out = SolveSummary()
     tol = settings.grad_tol * force_scale(problem)
-    params = problem.membrane.control_points
+    coords = getattr(optimizer, "coordinates", None) or ControlPointCoordinates(problem.membrane)
+    params = coords.parameter
     problem.set_friction_reference()
+
+    def closure():
+        return coords.closure(problem.closure)
+
+    group = optimizer.param_groups[0]
+    group["grad_tol_abs"] = tol  # the inner solve stops where the outer test would pass
+    hessian = None
     for outer in range(settings.max_outer + 1):
         moved = problem.freeze()
-        problem.closure()
+        coords.rebase()
+        total, parts = closure()
         out.evaluations += 1
         grad = params.grad.abs().max().item()
         out.grad_norm = grad
-        if not math.isfinite(grad):
-            raise FloatingPointError("the energy gradient is not finite at an accepted shape")
+        if not (math.isfinite(grad) and math.isfinite(float(total))):
+            bad = [name for name, value in parts.items() if not math.isfinite(float(value))]
+            raise FloatingPointError("the energy or its gradient is not finite at the start of an outer iteration"
+                                     + (f" (terms: {', '.join(bad)})" if bad else ""))
         if grad <= tol and moved <= settings.contact_tol:
             out.converged, out.reason = True, f"|g| = {grad:.2e} <= {tol:.2e} pN, contacts moved {moved:.1e} nm"
             return out
         if outer == settings.max_outer:
             break
-        optimizer.set_preconditioner(problem.preconditioner())
-        res = optimizer.step(problem.closure)
+        if hessian is None:  # built once per solve, mapped to the re-based unknowns every outer iteration
+            hessian = problem.hessian()
+        optimizer.set_preconditioner(hessian.factorize(params, reduction=coords.reduction()))
+        res = optimizer.step(closure)
         out.outer_iterations += 1
         out.iterations += res.iterations
         out.evaluations += res.evaluations
@@ -200,7 +249,8 @@ def simulate(problem: QuasistaticProblem, motion: Callable[[float], torch.Tensor
              dt: float, settings: SolverSettings = SolverSettings(), refine_events: bool = True,
              refine_fraction: float = 0.8, refine_substeps: int = 4, start_step: int = 0,
              start_time: float = 0.0, relax: bool = True,
-             reference_area_element: torch.Tensor | None = None) -> Iterator[StepRecord]:
+             reference_area_element: torch.Tensor | None = None,
+             reparametrizer=None) -> Iterator[StepRecord]:
     """Run the quasistatic time loop, yielding a StepRecord per step.
 
     Args:
@@ -214,11 +264,12 @@ def simulate(problem: QuasistaticProblem, motion: Callable[[float], torch.Tensor
             time first and yields it as step ``start_step`` (the initial relaxation).
         reference_area_element: (N,) sqrt(a0) of the records' area ratios; default the
             shape at the start (pass the initial shape's when resuming).
+        reparametrizer: a :class:`~.remesh.Reparametrizer` run before every time step
+            (after the relaxation), or None.
     """
     _checks.positive("t_end", t_end)
     _checks.positive("dt", dt)
-    optimizer = PreconditionedLBFGS([problem.membrane.control_points], history=settings.history,
-                                    max_iter=settings.max_inner, grad_tol=1e-8)
+    optimizer = make_optimizer(problem, settings)
     if reference_area_element is None:
         with torch.no_grad():
             reference_area_element = problem.membrane().area_element.clone()
@@ -233,13 +284,28 @@ def simulate(problem: QuasistaticProblem, motion: Callable[[float], torch.Tensor
         h = dt
         if refine_events and tether is not None and problem.obstacles.tethered.any():
             with torch.no_grad():
-                tension = tether.force(problem.distances(), problem.obstacles.tethered).max().item()
-            if tension > refine_fraction * tether.f_max:
-                h = dt / refine_substeps
+                d = problem.distances()
+                tethered = problem.obstacles.tethered
+                load = (tether.force(d, tethered) / tether.f_max_of(d)).max().item()  # tension / F_max
+                d_c = tether.breaking_distances(d)
+                engaged = tethered & (d > 0) & (d < d_c)
+                move = 0.0  # the largest coming move of an engaged tether's obstacle, in units of d_c
+                if motion is not None and bool(engaged.any()):
+                    step_move = torch.linalg.vector_norm(motion(min(t + dt, t_end)) - problem.obstacles.points, dim=-1)
+                    move = float((step_move / d_c)[engaged].max())
+            substeps = refine_substeps if load > refine_fraction else 1
+            # an engaged tether's obstacle moves at most half the cap length d_c per step
+            substeps = max(substeps, math.ceil(move / 0.5))
+            h = dt / substeps
         t_new = min(t + h, t_end)
         start = time.perf_counter()
+        if reparametrizer is not None:
+            reparametrizer.step(problem.membrane)
         if motion is not None:
-            problem.obstacles.move_to(motion(t_new))
+            new = motion(t_new)
+            if settings.predictor:
+                problem.follow_engaged_tethers(new)
+            problem.obstacles.move_to(new)
         summary, ruptures = advance(problem, optimizer, settings)
         t, step = t_new, step + 1
         yield _record(problem, step, t, summary, ruptures, reference, time.perf_counter() - start)

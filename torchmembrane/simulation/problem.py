@@ -29,15 +29,15 @@ from ..energies import AreaGlobal, AreaLocal, Bending, EnergyInputs, EnergySum
 from ..energies.boundary import RearBoundary
 from ..energies.contact import Push, Tether
 from ..energies.forces import Volume
-from ..energies.regularization import TangentialFriction
+from ..energies.regularization import MeshRegularity, TangentialFriction
 from ..geometry.basis import point_basis
 from ..geometry.surface import Geometry
 from ..membrane import Membrane
 from ..obstacles import Obstacles
-from ..optim.preconditioner import local_hessian_preconditioner, point_gram
+from ..optim.preconditioner import HessianApproximation, local_hessian, point_gram
 
 #: terms whose energy is a sum of per-point densities of D (see optim.preconditioner)
-LOCAL_TERMS = (Bending, AreaLocal, TangentialFriction, Volume)
+LOCAL_TERMS = (Bending, AreaLocal, TangentialFriction, MeshRegularity, Volume)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -141,6 +141,38 @@ class QuasistaticProblem(nn.Module):
             if isinstance(term, TangentialFriction):
                 term.set_reference(geo)
 
+    @torch.no_grad()
+    def follow_engaged_tethers(self, new_points: torch.Tensor) -> int:
+        """Move the surface at every engaged tether by its obstacle's coming move; returns how many moved.
+
+        A tether is engaged when it is tethered and 0 < d < d_c = F_max / k at the contact
+        point s* (re-projected here).  For an obstacle moving by Delta, the control points of the
+        contact's element get the least-norm change that moves r(s*) by Delta,
+
+            Delta X_j = phi_j(s*) Delta / sum_k phi_k(s*)^2,
+
+        so the next solve starts with the tether as stretched as it was (a predictor: the
+        minimization then smooths the dent).  This keeps the shape on the branch that
+        depends continuously on time (paper, section 2) when an obstacle moves further in
+        one step than the tether's cap length.
+        """
+        tether = self.tether_term()
+        if tether is None or self.obstacles is None or not bool(self.obstacles.tethered.any()):
+            return 0
+        self.freeze()  # contact points of the current shape (a re-parametrization may have moved s*)
+        d = self.distances()
+        engaged = self.obstacles.tethered & (d > 0) & (d < tether.breaking_distances(d))
+        delta = new_points - self.obstacles.points
+        engaged &= torch.linalg.vector_norm(delta, dim=-1) > 0
+        if not bool(engaged.any()):
+            return 0
+        phi = self.contact.phi[0][engaged]  # (K, 12) basis values at s*
+        index = self.contact.index[engaged]  # (K, 12)
+        change = phi[..., None] * (delta[engaged] / (phi**2).sum(-1, keepdim=True))[:, None, :]  # (K, 12, 3)
+        flat = self.membrane.control_points.view(-1, 3)
+        flat.index_add_(0, index.reshape(-1), change.reshape(-1, 3))
+        return int(engaged.sum())
+
     # ------------------------------------------------------------ evaluation
     def contact_geometry(self) -> Geometry:
         """Differentiable Geometry (M points) of the membrane at the frozen contact points."""
@@ -199,8 +231,12 @@ class QuasistaticProblem(nn.Module):
         inputs = EnergyInputs(geometry=geo, frozen_geometry=self.frozen_geometry)
         return torch.stack([t(inputs) for t in local]).sum()
 
-    def preconditioner(self, shift: float = 1e-6):
-        """The sparse projected-Hessian preconditioner at the current shape (see optim.preconditioner).
+    def preconditioner(self, shift: float = 1e-6, reduction=None):
+        """``apply(v) ~ H^{-1} v``: :meth:`hessian` factorized (``reduction`` (3C, n) maps it to other unknowns)."""
+        return self.hessian().factorize(self.membrane.control_points, shift=shift, reduction=reduction)
+
+    def hessian(self) -> HessianApproximation:
+        """The sparse projected-Hessian approximation at the current shape (see optim.preconditioner).
 
         Besides the local terms it includes the local part of the rear-boundary penalty,
         2 mu_rear sum_k w_k (phi_k phi_k^T) kron (d d^T), the rank-one Gauss-Newton
@@ -229,12 +265,12 @@ class QuasistaticProblem(nn.Module):
                 if isinstance(term, Push):
                     weight = torch.where(d < 0, 2 * term.mu_push, 0.0)
                 else:  # the spring acts while 0 < d < d_c on tethered obstacles
-                    active = self.obstacles.tethered & (d > 0) & (d < term.breaking_distance)
+                    active = self.obstacles.tethered & (d > 0) & (d < term.breaking_distances(d))
                     weight = torch.where(active, term.mu_tether, 0.0)
                 if bool((weight > 0).any()):
                     extra.append(point_gram(self.membrane.grid, self.contact.params.cpu().double().numpy(),
                                             weight.cpu().double().numpy(), geo.normals.cpu().double().numpy()))
-        return local_hessian_preconditioner(self.membrane, self.local_energy, shift=shift, extra=extra, low_rank=low_rank)
+        return local_hessian(self.membrane, self.local_energy, extra=extra, low_rank=low_rank)
 
     # ------------------------------------------------------------ diagnostics
     def obstacle_forces(self) -> dict[str, torch.Tensor]:

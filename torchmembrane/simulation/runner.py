@@ -115,7 +115,7 @@ def run_scene(scene: Scene, out: Path | str, *, resume: bool = False, device=Non
     try:
         for rec in simulate(run.problem, run.motion, t_end=tcfg.t_end, dt=tcfg.dt, settings=run.settings,
                             refine_events=tcfg.refine_events, start_step=step, start_time=t, relax=relax,
-                            reference_area_element=initial_area_element):
+                            reference_area_element=initial_area_element, reparametrizer=run.reparametrizer):
             step, t = rec.step, rec.time
             records.append(rec.to_dict())
             snapshots.append(_snapshot(run))
@@ -144,6 +144,17 @@ def run_scene(scene: Scene, out: Path | str, *, resume: bool = False, device=Non
                 raise _Stop()
     except _Stop:
         return {"stopped": True, "step": step, "time": t}
+    except FloatingPointError as err:
+        # keep the last good state: the last recorded step, checkpointed so that the run can resume
+        if snapshots:
+            with torch.no_grad():
+                run.membrane.control_points.copy_(snapshots[-1]["control_points"].to(run.membrane.control_points))
+                if run.problem.obstacles is not None:
+                    run.problem.obstacles.move_to(snapshots[-1]["obstacles"].to(run.problem.obstacles.points))
+                    run.problem.obstacles.tethered.copy_(snapshots[-1]["tethered"].to(run.problem.obstacles.tethered.device))
+            checkpoint()
+        raise FloatingPointError(f"{scene.name}: the run stopped after step {step} (t = {t:.4g} s): {err}; "
+                                 f"the last good state is checkpointed in {out / 'checkpoints'}") from err
     finally:
         bar.close()
         for s, h in old.items():

@@ -44,6 +44,7 @@ marked required; keys without a default are required within their section::
     [effects.volume]       mu_vol (pN/nm^2)
     [effects.rear]         mu_rear (pN/nm^2), direction = [0, 1, 0] (non-zero)
     [effects.tangential]   mu_tan (pN/nm^3), a solver regularization
+    [effects.mesh]         mu_mesh (pN/nm), a solver regularization
     [effects.leading_edge] a table of positive numbers (format only, see check_supported)
 
     [[obstacles]]                  # one table per obstacle
@@ -58,7 +59,8 @@ marked required; keys without a default are required within their section::
     refine_events = true
 
     [solver]  max_iter = 200, grad_tol = 1e-6 (relative), energy_tol = 1e-10 (relative),
-              history = 10, max_outer = 10, fixed_point_tol = 1e-3 (nm)
+              history = 10, max_outer = 10, fixed_point_tol = 1e-3 (nm),
+              coordinates = "control_points" (or "normal"), reparametrize = false
     [output]  checkpoint_every = 5, mesh_every = 5 (steps), tensorboard = true, figures = true
 
     [filaments.polymerization] / .branching / .capping / .untethering
@@ -508,6 +510,16 @@ class TangentialConfig(_Section):
 
 
 @dataclasses.dataclass(frozen=True)
+class MeshConfig(_Section):
+    """[effects.mesh]: mesh regularity, a solver regularization (mu_mesh in pN/nm)."""
+
+    mu_mesh: float
+
+    def __post_init__(self):
+        _set(self, "mu_mesh", _positive("mu_mesh", self.mu_mesh))
+
+
+@dataclasses.dataclass(frozen=True)
 class Effects(_Section):
     """[effects]: one optional config per effect; None means the effect is off."""
 
@@ -520,12 +532,13 @@ class Effects(_Section):
     volume: VolumeConfig | None = None
     rear: RearConfig | None = None
     tangential: TangentialConfig | None = None
+    mesh: MeshConfig | None = None
     leading_edge: NumberTable | None = None
 
     CONFIGS: ClassVar[dict] = {
         "bending": BendingConfig, "area": AreaConfig, "area_local": AreaLocalConfig, "push": PushConfig,
         "tether": TetherConfig, "pull": PullConfig, "volume": VolumeConfig, "rear": RearConfig,
-        "tangential": TangentialConfig, "leading_edge": NumberTable,
+        "tangential": TangentialConfig, "mesh": MeshConfig, "leading_edge": NumberTable,
     }
 
     def __post_init__(self):
@@ -652,21 +665,28 @@ class Motion(_Section):
 
 @dataclasses.dataclass(frozen=True)
 class ObstacleConfig(_Section):
-    """One [[obstacles]] entry: a point (nm) at t = 0, tethered or not, and its motion."""
+    """One [[obstacles]] entry: a point (nm) at t = 0, tethered or not, and its motion.
+
+    ``f_max`` (pN, optional) overrides ``effects.tether.f_max`` for this obstacle's tether
+    (an anchor held by several linkers).
+    """
 
     position: tuple[float, float, float]
     tethered: bool = True
     motion: Motion = Motion()
+    f_max: float | None = None
 
     def __post_init__(self):
         _set(self, "position", _vector("position", self.position))
         _set(self, "tethered", _boolean("tethered", self.tethered))
         _instance("motion", self.motion, Motion)
+        if self.f_max is not None:
+            _set(self, "f_max", _positive("f_max", self.f_max))
 
     @classmethod
     def from_dict(cls, table: Mapping) -> "ObstacleConfig":
         table = dict(_as_table(table))
-        _check_keys(table, ("position", "tethered", "motion"), ("position",))
+        _check_keys(table, ("position", "tethered", "motion", "f_max"), ("position",))
         if "motion" in table:
             with _under("motion"):
                 table["motion"] = Motion.from_dict(table["motion"])
@@ -675,6 +695,12 @@ class ObstacleConfig(_Section):
     def position_at(self, t: float) -> tuple[float, float, float]:
         """Position (nm) at time t (s)."""
         return self.motion.position_at(t, self.position)
+
+    def to_dict(self) -> dict:
+        out = super().to_dict()
+        if out["f_max"] is None:  # absent: the scene-wide effects.tether.f_max
+            del out["f_max"]
+        return out
 
 
 @dataclasses.dataclass(frozen=True)
@@ -705,6 +731,10 @@ class SolverConfig(_Section):
         history: quasi-Newton memory (>= 1).
         max_outer: fixed-point (outer) iterations (>= 1).
         fixed_point_tol: shape change in nm below which the fixed point is reached (> 0).
+        coordinates: the unknowns, "control_points" (free xyz, the paper's; the default)
+            or "normal" (normal displacements of the control points, simulation.coordinates).
+        reparametrize: move the parametrization towards the initial one (shape kept)
+            before every time step (simulation.remesh).
     """
 
     max_iter: int = 200
@@ -713,8 +743,12 @@ class SolverConfig(_Section):
     history: int = 10
     max_outer: int = 10
     fixed_point_tol: float = 1e-3
+    coordinates: str = "control_points"
+    reparametrize: bool = False
 
     def __post_init__(self):
+        _set(self, "reparametrize", _boolean("reparametrize", self.reparametrize))
+        _set(self, "coordinates", _choice("coordinates", self.coordinates, ("normal", "control_points")))
         _set(self, "max_iter", _integer("max_iter", self.max_iter, low=1))
         _set(self, "grad_tol", _positive("grad_tol", self.grad_tol))
         _set(self, "energy_tol", _number("energy_tol", self.energy_tol, low=0.0, strict=False))

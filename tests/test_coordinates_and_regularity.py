@@ -1,0 +1,249 @@
+"""Normal-displacement unknowns, the mesh-regularity energy and the tangential re-parametrization."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from torchmembrane.energies import AreaGlobal, Bending, EnergyInputs
+from torchmembrane.energies.regularization import MeshRegularity, symmetric_dirichlet_density
+from torchmembrane.geometry.surface import geometry_from_derivatives
+from torchmembrane.membrane import Membrane
+from torchmembrane.optim.preconditioner import local_hessian
+from torchmembrane.simulation.coordinates import NormalCoordinates, control_point_normals
+from torchmembrane.simulation.remesh import Reparametrizer, surface_offset
+from torchmembrane.surfaces import CylinderPatch
+from torchmembrane.testing import gradcheck_energy, perturbed_membrane
+
+L = 400.0
+
+
+def small_membrane(**kwargs) -> Membrane:
+    return perturbed_membrane(9, 9, x_max=L, L2=L, amplitude=10.0, seed=1, q=2, **kwargs)
+
+
+# ---------------------------------------------------------------------- normal coordinates
+def test_flat_sheet_control_point_normals_are_e_z():
+    m = Membrane(9, 9, L, L, q=2)
+    nu = control_point_normals(m)
+    assert nu.shape == m.control_points.shape
+    assert torch.allclose(nu, torch.tensor([0.0, 0.0, 1.0], dtype=nu.dtype).expand_as(nu), atol=1e-12)
+
+
+def test_normal_coordinates_move_control_points_along_the_normals():
+    m = small_membrane()
+    coords = NormalCoordinates(m)
+    x0 = m.control_points.detach().clone()
+    w = torch.randn(coords.w.shape, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        coords.w.copy_(w)
+    coords.apply()
+    assert torch.allclose(m.control_points, x0 + w[..., None] * coords.normals)
+    v = coords.reduction()
+    assert np.allclose(v @ w.reshape(-1).numpy(), (m.control_points - x0).detach().reshape(-1).numpy())
+    coords.rebase()  # the current shape becomes the base: nothing moves
+    assert float(coords.w.detach().abs().max()) == 0.0
+    assert torch.equal(coords.base, m.control_points.detach())
+
+
+def test_normal_coordinates_gradient_is_the_directional_derivative():
+    """w.grad from the chain rule equals central differences of E(X_base + w nu)."""
+    m = small_membrane()
+    terms = {"bending": Bending(82.0), "area": AreaGlobal(1e-3, float(m().area) * 1.01)}
+
+    def energy():
+        return sum(t(EnergyInputs(geometry=m())) for t in terms.values())
+
+    def inner():
+        m.zero_grad(set_to_none=True)
+        e = energy()
+        e.backward()
+        return e.detach()
+
+    coords = NormalCoordinates(m)
+    coords.closure(inner)
+    grad = coords.w.grad.clone()
+    direction = torch.randn(coords.w.shape, dtype=torch.float64, generator=torch.Generator().manual_seed(2))
+    h = 1e-4
+    values = []
+    for sign in (1.0, -1.0):
+        with torch.no_grad():
+            coords.w.copy_(sign * h * direction)
+        coords.apply()
+        with torch.no_grad():
+            values.append(float(energy()))
+    fd = (values[0] - values[1]) / (2 * h)
+    assert fd == pytest.approx(float((grad * direction).sum()), rel=1e-6)
+
+
+def test_reduced_hessian_is_v_transpose_p_v():
+    m = small_membrane()
+    coords = NormalCoordinates(m)
+    bending = Bending(82.0)
+
+    def local(derivs):
+        return bending(m.geometry_from_periodic(derivs))
+
+    approx = local_hessian(m, local)
+    apply = approx.factorize(coords.w, shift=0.0, reduction=coords.reduction())
+    v = coords.reduction()
+    expected = (v.T @ approx.matrix @ v).toarray()
+    assert apply.matrix.shape == (coords.w.numel(), coords.w.numel())
+    assert np.allclose(apply.matrix.toarray(), expected, rtol=1e-12, atol=1e-12 * abs(expected).max())
+
+
+# ---------------------------------------------------------------------- mesh regularity
+def test_symmetric_dirichlet_density_by_hand():
+    g0 = torch.tensor([[[2.0, 0.5], [0.5, 1.0]]], dtype=torch.float64)
+    assert float(symmetric_dirichlet_density(g0, g0)) == pytest.approx(0.0, abs=1e-14)
+    for c in (0.5, 1.5, 3.0):  # g = c g0: G = c I, density 2c + 2/c - 4
+        assert float(symmetric_dirichlet_density(c * g0, g0)) == pytest.approx(2 * c + 2 / c - 4, rel=1e-12)
+    # a collapsing metric makes it blow up like 1/det
+    thin = torch.tensor([[[1.0, 0.0], [0.0, 1e-8]]], dtype=torch.float64)
+    assert float(symmetric_dirichlet_density(thin, torch.eye(2, dtype=torch.float64)[None])) > 1e7
+
+
+def test_mesh_regularity_of_a_sheet_stretched_in_y():
+    """r = (s1, c s2, 0) on the flat reference: g = diag(1, c^2), E = mu/2 (c^2 + 1/c^2 - 2) L1 L2."""
+    ref = Membrane(9, 9, L, L, q=2)
+    with torch.no_grad():
+        term = MeshRegularity(0.01, ref())
+        assert float(term(ref())) == pytest.approx(0.0, abs=1e-9)
+        for c in (0.6, 1.3, 2.0):
+            x = ref.control_points.detach().clone()
+            x[..., 1] *= c  # linear precision: the surface is exactly (s1, c s2, 0)
+            value = float(term(Membrane(9, 9, L, L, q=2, control_points=x)()))
+            assert value == pytest.approx(0.5 * 0.01 * (c**2 + 1 / c**2 - 2) * L * L, rel=1e-10)
+
+
+def test_mesh_regularity_gradcheck():
+    m = small_membrane()
+    with torch.no_grad():
+        term = MeshRegularity(0.01, Membrane(9, 9, L, L, q=2)())
+    assert gradcheck_energy(m, lambda mem: term(mem()))
+
+
+# ---------------------------------------------------------------------- re-parametrization
+def exact_cylinder(s: torch.Tensor, radius: float) -> "Geometry":
+    """Geometry of r = (s1, R cos(s2/R), R sin(s2/R)) with exact derivatives."""
+    phi = s[:, 1] / radius
+    zero, one = torch.zeros_like(phi), torch.ones_like(phi)
+    r = torch.stack([s[:, 0], radius * torch.cos(phi), radius * torch.sin(phi)], -1)
+    r1 = torch.stack([one, zero, zero], -1)
+    r2 = torch.stack([zero, -torch.sin(phi), torch.cos(phi)], -1)
+    r22 = torch.stack([zero, -torch.cos(phi), -torch.sin(phi)], -1) / radius
+    z3 = torch.zeros_like(r)
+    return geometry_from_derivatives((r, r1, r2, z3, z3, r22), s, torch.ones_like(phi))
+
+
+def test_surface_offset_is_second_order_exact_on_a_cylinder():
+    """Points slid along the cylinder by delta are on it: e = O(delta^3), while d . n = O(delta^2)."""
+    radius = 50.0
+    s = torch.tensor([[10.0, 20.0], [30.0, 60.0], [5.0, 100.0]], dtype=torch.float64)
+    old = exact_cylinder(s, radius)
+    for delta in (1.0, 4.0):
+        moved = exact_cylinder(s + torch.tensor([0.3 * delta, delta], dtype=torch.float64), radius).points
+        e = surface_offset(moved, old).abs().max()
+        first_order = ((moved - old.points) * old.normals).sum(-1).abs().max()
+        assert float(first_order) == pytest.approx(delta**2 / (2 * radius), rel=0.05)
+        assert float(e) < 0.02 * float(first_order)
+    off = old.points + 0.7 * old.normals  # a move off the surface is measured exactly
+    assert torch.allclose(surface_offset(off, old), torch.full((3,), 0.7, dtype=torch.float64))
+
+
+def test_reparametrizer_regularizes_and_keeps_the_shape():
+    """A cylinder patch with a distorted parametrization gets more regular and stays on the cylinder."""
+    cyl = CylinderPatch(L1=L, radius=200.0, L2=400.0)
+    regular = Membrane.fit(cyl.fn, 9, 13, L, cyl.L2, q=2)
+    amp = 25.0
+
+    def distorted(s1, s2):
+        return cyl.fn(s1, s2 + amp * torch.sin(math.pi * s2 / cyl.L2) ** 2 * torch.sin(2 * math.pi * s2 / cyl.L2))
+
+    m = Membrane.fit(distorted, 9, 13, L, cyl.L2, q=2)
+    with torch.no_grad():
+        rp = Reparametrizer(regular(), max_iter=30)
+        before = float(rp.regularity(m(second_order=False)))
+        line_before = m.boundary().geometry.points.clone()
+    result = rp.step(m)
+    with torch.no_grad():
+        after = float(rp.regularity(m(second_order=False)))
+        pts = m(second_order=False).points
+        radial = torch.linalg.vector_norm(pts[:, 1:], dim=-1)
+        line_after = m.boundary().geometry.points
+    assert result.regularity == pytest.approx(after, rel=1e-9)
+    assert after < 0.5 * before
+    assert float((radial - cyl.radius).abs().max()) < 0.2  # nm: still on the cylinder (fit error about 0.05)
+    assert float((line_after - line_before).abs().max()) < 0.05  # nm: the boundary line is held
+
+
+def test_reparametrizer_rejects_bad_settings():
+    with torch.no_grad():
+        geo = Membrane(9, 9, L, L, q=2)()
+    with pytest.raises(ValueError, match="fidelity"):
+        Reparametrizer(geo, fidelity=-1.0)
+    with pytest.raises(ValueError, match="max_iter"):
+        Reparametrizer(geo, max_iter=0)
+
+
+# ---------------------------------------------------------------------- analysis
+def test_surface_distances_of_a_shifted_sheet():
+    from torchmembrane.simulation import analysis
+
+    a = Membrane(9, 9, L, L, q=2)
+    x = a.control_points.detach().clone()
+    x[..., 2] += 5.0
+    b = Membrane(9, 9, L, L, q=2, control_points=x)
+    assert analysis.hausdorff_distance(a, a) == pytest.approx(0.0, abs=1e-12)
+    assert analysis.hausdorff_distance(a, b) == pytest.approx(5.0, rel=1e-9)  # the same sample grid, 5 nm apart
+    x = a.control_points.detach().clone()
+    x[..., 0] += 0.37 * L  # slid along the periodic direction: the same surface
+    spacing = L / 8 / 8  # cell size over q: samples lie this far apart in x
+    assert analysis.hausdorff_distance(a, Membrane(9, 9, L, L, q=2, control_points=x), q=8) <= 0.5 * spacing + 1e-9
+    assert analysis.tip_position(b, direction=(0.0, 0.0, 1.0)) == pytest.approx(5.0, rel=1e-9)
+    assert analysis.control_point_change(a, b) == pytest.approx(5.0)
+
+
+def test_rupture_times_and_force_displacement_from_records():
+    from torchmembrane.simulation import analysis
+
+    records = [{"time": 0.0, "ruptures": [], "obstacle_positions": [[0, 1.0, 0]], "obstacle_forces": [2.0]},
+               {"time": 0.1, "ruptures": [0], "obstacle_positions": [[0, 3.0, 0]], "obstacle_forces": [0.0]},
+               {"time": 0.2, "ruptures": [], "obstacle_positions": [[0, 6.0, 0]], "obstacle_forces": [0.0]}]
+    assert analysis.rupture_times(records) == {0: 0.1}
+    t, disp, force = analysis.force_displacement(records)
+    assert list(t) == [0.0, 0.1, 0.2] and list(disp) == [0.0, 2.0, 5.0] and list(force) == [2.0, 0.0, 0.0]
+
+
+# ---------------------------------------------------------------------- per-obstacle rupture forces
+def test_tether_limits_per_obstacle_by_hand():
+    from torchmembrane.energies.contact import Tether
+
+    d = torch.tensor([3.0, 3.0, 3.0], dtype=torch.float64)
+    tethered = torch.tensor([True, True, True])
+    term = Tether(1.0, 2.5, limits=torch.tensor([2.0, 4.0, 10.0]))
+    # caps d_c = F_max / k = 2, 4, 10 nm: stretches 2, 3, 3 -> 0.5 (4 + 9 + 9)
+    assert float(term(EnergyInputs(geometry=None, distances=d, tethered=tethered))) == pytest.approx(11.0)
+    assert term.ruptured(d, tethered).tolist() == [True, False, False]
+    assert term.breaking_distances(d).tolist() == [2.0, 4.0, 10.0]
+    with pytest.raises(ValueError, match="limits"):
+        Tether(1.0, 2.5, limits=torch.tensor([2.0, -1.0]))
+    with pytest.raises(ValueError, match="limits for 3 obstacles"):
+        term.ruptured(d[:2], tethered[:2])
+
+
+def test_scene_obstacle_f_max_reaches_the_tether():
+    from torchmembrane.simulation.build import build
+    from torchmembrane.simulation.scene import Scene, SceneError
+
+    base = {"name": "pins", "membrane": {"n1": 5, "n2": 5, "x_max": 100.0, "q": 1,
+                                         "initial": {"shape": "flat", "L2": 100.0}},
+            "effects": {"bending": {"mu_bend": 82.0}, "tether": {"mu_tether": 1.0, "f_max": 2.0}},
+            "obstacles": [{"position": [50.0, 50.0, 1.0]}, {"position": [20.0, 50.0, 1.0], "f_max": 6.0}]}
+    run = build(Scene.from_dict(base))
+    assert run.problem.tether_term().limits.tolist() == [2.0, 6.0]
+    base["obstacles"][1]["f_max"] = -1.0
+    with pytest.raises(SceneError, match=r"obstacles\[1\]\.f_max"):
+        Scene.from_dict(base)

@@ -1,0 +1,116 @@
+"""The unknowns of a quasistatic minimization: control points, or their normal displacements.
+
+The membrane energy (bending, area, obstacles, boundary) depends on the shape only, so a
+tangential move of the control points that keeps the shape costs almost nothing, and an
+optimizer over free xyz control points drifts along it: elements slide away from a point
+load and collapse (see docs/model.md).  :class:`NormalCoordinates` removes that freedom:
+within one minimization the control points are
+
+    X_j = X_j^base + w_j nu_j,          w: (n1 - 1, n2 + 2), nu: (n1 - 1, n2 + 2, 3),
+
+with nu_j the unit surface normal at the parameter point of control point j,
+s_j = (j1 h1, clamp((j2 - 1) h2, 0, L2)), frozen at the base shape.  The solver moves the
+base to the current shape at every outer (fixed-point) iteration, so the directions
+follow the shape as it deforms (with the base fixed for a whole solve, the relaxation
+of the initial shape took 3-4 line-search evaluations an iteration and stalled).  One unknown per control point matches the one normal degree of
+freedom per point of a surface; the gradient is the chain rule dE/dw_j = nu_j . dE/dX_j
+and a Hessian approximation P_X maps to V^T P_X V with V the (3C, C) matrix of the normals.
+
+:class:`ControlPointCoordinates` is the identity (the paper's free xyz control points).
+"""
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse
+import torch
+from torch import nn
+
+from ..membrane import Membrane
+
+
+def control_point_params(membrane: Membrane) -> torch.Tensor:
+    """(n1 - 1, n2 + 2, 2) parameter points s_j of the control points, s2 clamped to [0, L2]."""
+    g = membrane.grid
+    ref = membrane.control_points
+    j1 = torch.arange(g.shape[0], dtype=ref.dtype, device=ref.device) * g.h1
+    j2 = ((torch.arange(g.shape[1], dtype=ref.dtype, device=ref.device) - 1) * g.h2).clamp(0.0, g.L2)
+    return torch.stack(torch.broadcast_tensors(j1[:, None], j2[None, :]), dim=-1)
+
+
+def control_point_normals(membrane: Membrane) -> torch.Tensor:
+    """(n1 - 1, n2 + 2, 3) unit outward surface normals at the control points' parameter points."""
+    with torch.no_grad():
+        s = control_point_params(membrane)
+        normals = membrane.evaluate(s.reshape(-1, 2)).normals
+    return normals.reshape(s.shape[:-1] + (3,))
+
+
+class ControlPointCoordinates(nn.Module):
+    """The control points themselves as the unknowns (the paper's formulation)."""
+
+    def __init__(self, membrane: Membrane):
+        super().__init__()
+        self.membrane = membrane
+
+    @property
+    def parameter(self) -> nn.Parameter:
+        return self.membrane.control_points
+
+    def rebase(self) -> None:
+        """Nothing to do: the unknowns are the control points."""
+
+    def closure(self, inner):
+        """``inner`` evaluates and backpropagates into the control points; returned as is."""
+        return inner()
+
+    def reduction(self) -> scipy.sparse.spmatrix | None:
+        return None
+
+
+class NormalCoordinates(nn.Module):
+    """Normal displacements w of the control points from a base shape (see the module docstring).
+
+    Args:
+        membrane: the membrane whose control points it drives.
+    """
+
+    def __init__(self, membrane: Membrane):
+        super().__init__()
+        self.membrane = membrane
+        x = membrane.control_points
+        self.w = nn.Parameter(torch.zeros(x.shape[:-1], dtype=x.dtype, device=x.device))
+        self.register_buffer("base", x.detach().clone())
+        self.register_buffer("normals", torch.zeros_like(x))
+        self.rebase()
+
+    @property
+    def parameter(self) -> nn.Parameter:
+        return self.w
+
+    @torch.no_grad()
+    def rebase(self) -> None:
+        """Make the current control points the base, recompute the normals, set w = 0."""
+        self.base.copy_(self.membrane.control_points)
+        self.normals.copy_(control_point_normals(self.membrane))
+        self.w.zero_()
+
+    @torch.no_grad()
+    def apply(self) -> None:
+        """Set the membrane's control points to X^base + w nu."""
+        self.membrane.control_points.copy_(self.base + self.w[..., None] * self.normals)
+
+    def closure(self, inner):
+        """Apply w, run ``inner`` (which fills ``control_points.grad``) and set w.grad = nu . dE/dX."""
+        self.apply()
+        out = inner()
+        grad = self.membrane.control_points.grad
+        self.w.grad = (grad * self.normals).sum(-1) if grad is not None else torch.zeros_like(self.w)
+        return out
+
+    def reduction(self) -> scipy.sparse.csc_matrix:
+        """V (3C, C): column j holds nu_j in the rows of control point j (C-order flattening)."""
+        nu = self.normals.detach().reshape(-1, 3).cpu().double().numpy()
+        c = nu.shape[0]
+        rows = (np.arange(c)[:, None] * 3 + np.arange(3)).reshape(-1)
+        cols = np.repeat(np.arange(c), 3)
+        return scipy.sparse.csc_matrix((nu.reshape(-1), (rows, cols)), shape=(3 * c, c))

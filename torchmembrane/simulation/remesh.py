@@ -1,0 +1,132 @@
+"""Tangential re-parametrization between time steps: keep the shape, make the elements regular again.
+
+With normal-displacement unknowns (simulation.coordinates) the parametrization follows
+the shape: where a bulge grows, the elements near its tip stretch and those on its
+flanks shear.  Before each time step :class:`Reparametrizer` moves the control points
+so that the metric g of the parametrization comes closer to the initial one g0, while
+the surface stays where it is.  It minimizes over the control points X
+
+    R(X) = int [tr(g0^-1 g) + tr(g^-1 g0) - 4] d sigma_0                     (regularity)
+         + W/2 int e^2 d sigma_old                                             (shape kept)
+         + W_b/2 int_{Gamma_r} |r - r_old|^2 ds_old                          (boundary kept)
+
+where e is the distance of the moved point r(s) from the old surface to second order.
+With d = r(s) - r_old(s), its parameter offset delta = a_old^-1 (r_1 . d, r_2 . d) and
+the old second fundamental form b_old (b_ij = r_ij . n),
+
+    e = d . n_old - 1/2 delta^T b_old delta,
+
+so sliding along a curved surface costs nothing up to O(|d|^3) (the first-order
+distance d . n_old would charge kappa |d|^2 / 2 and pin the parametrization in curved
+regions, the tip of a bulge).  W = fidelity / h^2 and W_b = fidelity / h (h the
+smaller grid spacing), so a move off the surface costs ``fidelity`` times the
+regularity scale.  The next quasistatic solve corrects what remains; the boundary
+line is held so that the membrane's extent and area do not change.  The minimization is the preconditioned L-BFGS with the exact
+projected Hessian blocks of the two local terms, run for a few iterations only: it
+only has to keep up with the slow drift of the parametrization.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import torch
+from torch import nn
+
+from ..energies.base import integrate
+from ..energies.regularization import symmetric_dirichlet_density
+from ..geometry.surface import Geometry
+from ..membrane import Membrane
+from ..optim import PreconditionedLBFGS
+from ..optim.preconditioner import local_hessian_preconditioner, point_gram
+
+
+def surface_offset(points: torch.Tensor, old: Geometry) -> torch.Tensor:
+    """Signed distance e (N,) of points (N, 3) from the old surface near r_old(s), to second order.
+
+    e = d . n - 1/2 delta^T b delta with d = points - r_old(s) and delta = a^-1 (r_1 . d, r_2 . d).
+    """
+    d = points - old.points
+    tangential = torch.stack([(d * old.r1).sum(-1), (d * old.r2).sum(-1)], dim=-1)  # (N, 2)
+    delta = torch.linalg.solve(old.metric, tangential[..., None])[..., 0]  # (N, 2)
+    curved = (delta[:, :, None] * old.second_form * delta[:, None, :]).sum((-2, -1))
+    return (d * old.normals).sum(-1) - 0.5 * curved
+
+
+@dataclasses.dataclass(frozen=True)
+class ReparametrizeResult:
+    """What one :meth:`Reparametrizer.step` did: iterations, the regularity before and after,
+    and the largest distance (nm) the surface moved along the old normals."""
+
+    iterations: int
+    regularity_start: float
+    regularity: float
+    normal_change: float
+
+
+class Reparametrizer(nn.Module):
+    """Moves the parametrization towards the initial metric g0 without changing the shape.
+
+    Args:
+        reference: the Geometry of the initial shape (its metric is g0, its weights d sigma_0).
+        fidelity: weight of the shape and boundary terms relative to the regularity (dimensionless).
+        max_iter: L-BFGS iterations per step.
+        points_per_cell: samples of the boundary line per cell.
+    """
+
+    def __init__(self, reference: Geometry, fidelity: float = 1e4, max_iter: int = 10, points_per_cell: int = 4):
+        super().__init__()
+        if not (fidelity > 0 and np.isfinite(fidelity)):
+            raise ValueError(f"fidelity must be a positive finite number, got {fidelity!r}")
+        if not isinstance(max_iter, int) or max_iter < 1:
+            raise ValueError(f"max_iter must be an integer >= 1, got {max_iter!r}")
+        self.fidelity = float(fidelity)
+        self.max_iter = max_iter
+        self.points_per_cell = points_per_cell
+        self.register_buffer("ref_metric", reference.metric.detach().clone())
+        self.register_buffer("ref_weights", reference.weights.detach().clone())
+
+    def regularity(self, geometry: Geometry) -> torch.Tensor:
+        """int [tr(g0^-1 g) + tr(g^-1 g0) - 4] d sigma_0 (nm^2): zero for the initial parametrization."""
+        return integrate(symmetric_dirichlet_density(geometry.metric, self.ref_metric), self.ref_weights)
+
+    def step(self, membrane: Membrane) -> ReparametrizeResult:
+        """Move ``membrane``'s control points in place (see the module docstring)."""
+        grid = membrane.grid
+        h = min(grid.h1, grid.h2)
+        w_shape, w_line = self.fidelity / h**2, self.fidelity / h
+        with torch.no_grad():
+            old = membrane()
+            old_line = membrane.boundary(self.points_per_cell).geometry
+            start = float(self.regularity(old))
+
+        def shape_term(geo: Geometry) -> torch.Tensor:
+            return 0.5 * w_shape * integrate(surface_offset(geo.points, old) ** 2, old.weights)
+
+        def objective() -> torch.Tensor:
+            geo = membrane(second_order=False)
+            line = membrane.boundary(self.points_per_cell).geometry
+            boundary = 0.5 * w_line * integrate(((line.points - old_line.points) ** 2).sum(-1), old_line.weights)
+            return self.regularity(geo) + shape_term(geo) + boundary
+
+        def closure():
+            membrane.zero_grad(set_to_none=True)
+            value = objective()
+            value.backward()
+            return value.detach()
+
+        def local_energy(derivs):
+            geo = membrane.geometry_from_periodic(derivs)
+            return self.regularity(geo) + shape_term(geo)
+
+        params = old_line.params.cpu().double().numpy()
+        weights = w_line * old_line.weights.cpu().double().numpy()
+        grams = [point_gram(grid, params, weights, np.eye(3)[k]) for k in range(3)]
+        optimizer = PreconditionedLBFGS([membrane.control_points], max_iter=self.max_iter, grad_tol=1e-6)
+        optimizer.set_preconditioner(local_hessian_preconditioner(membrane, local_energy, extra=grams))
+        result = optimizer.step(closure)
+        with torch.no_grad():
+            new = membrane(second_order=False)
+            moved = float(surface_offset(new.points, old).abs().max())
+            end = float(self.regularity(new))
+        return ReparametrizeResult(result.iterations, start, end, moved)

@@ -30,3 +30,38 @@ def test_minimal_push_script(tmp_path):
     assert len(mesh.faces) > 0
     assert list((tmp_path / "run" / "tensorboard").glob("events.out.tfevents.*"))
     assert list((tmp_path / "run" / "checkpoints").glob("checkpoint_*.pt"))
+
+
+def _events(folder: Path) -> dict:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(folder))
+    acc.Reload()
+    return acc
+
+
+def test_tethered_obstacles_script_writes_the_run_folder(tmp_path):
+    """The model-problem script on a coarse grid for 0.2 s: summary keys, events, meshes with obstacles, figures."""
+    out = tmp_path / "run"
+    proc = subprocess.run([sys.executable, str(ROOT / "experiments" / "tethered_obstacles.py"), "--out", str(out),
+                           "--n1", "9", "--n2", "13", "--t-end", "0.2", "--no-progress"],
+                          capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    import json
+
+    summary = json.loads((out / "summary.json").read_text())
+    for key in ("tip_displacement_1s", "hausdorff_t0_t2", "rupture_time", "hausdorff_t0_final", "wall_time"):
+        assert key in summary
+    assert summary["hausdorff_t0_t2"] is None and summary["rupture_time"] is None  # the run ends at 0.2 s
+    assert summary["wall_time"] > 0 and summary["converged_steps"] == summary["steps"] == 3
+    assert 0 < summary["hausdorff_t0_final"] < 30.0  # nm: the obstacle moved 20 nm
+    acc = _events(out / "tensorboard")
+    scalars = set(acc.Tags()["scalars"])
+    assert {"energy/bending", "energy/tether", "solver/iterations", "solver/line_search_steps",
+            "tethers/count"} <= scalars
+    assert [e.value for e in acc.Scalars("tethers/count")] == [5, 5, 5]
+    membrane = trimesh.load(out / "meshes" / "step_000000.ply", process=False)
+    with_obstacles = trimesh.load(out / "meshes" / "fig6_A.ply", process=False)
+    assert len(with_obstacles.vertices) > len(membrane.vertices)  # five spheres added
+    for name in ("fig6.png", "hysteresis.png", "forces.png"):
+        assert (out / "figures" / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -259,6 +259,44 @@ def test_all_tethers_break_in_one_step_and_the_run_continues():
         assert rec.parts["bending"] < 1e-6 * records[1].parts["bending"]
 
 
+@pytest.mark.slow
+def test_a_tether_breaks_inside_a_minimization():
+    """One tether pulled down 3 nm a step: the step whose solve carries it past F_max/k completes.
+
+    The capped spring's energy is flat beyond d_c = F_max/k, so once the line search tries a
+    point past d_c the membrane may relax away from the obstacle; the step then records the
+    rupture once, the optimizer forgets its memory and the sheet flows on to the flat minimum.
+    """
+    moves = {"kind": "piecewise_velocity", "times": [0.0], "velocities": [[0.0, 0.0, -30.0]]}
+    obstacles = [{"position": [200.0, 120.0, 0.0], "tethered": True, "motion": moves},
+                 {"position": [200.0, 280.0, 0.0], "tethered": False}]
+    scene = minimal_scene(obstacles=obstacles, volume=None, tether={"mu_tether": 0.1, "f_max": 0.5})
+    run = build(scene)
+    seen = []  # (step, d of the tethered obstacle) at every energy evaluation
+    distances = run.problem.distances
+
+    def spy(geometry=None):
+        d = distances(geometry)
+        seen.append((len(records), float(d[0])))
+        return d
+
+    run.problem.distances = spy
+    records = []
+    for rec in simulate(run.problem, run.motion, t_end=1.5, dt=0.1, settings=SETTINGS, refine_events=False):
+        records.append(rec)
+    d_c = 0.5 / 0.1
+    events = [(r.step, r.ruptures) for r in records if r.ruptures]
+    assert len(events) == 1 and events[0][1] == [0], events  # one rupture, recorded once
+    step = events[0][0]
+    in_step = [d for k, d in seen if k == step]
+    assert min(in_step) < d_c < max(in_step)  # the minimization crossed the cap
+    assert all(r.converged for r in records), [r.reason for r in records]
+    before, after = records[step - 1], records[-1]
+    assert before.tethered == 1 and after.tethered == 0
+    assert before.parts["bending"] > 0 and after.parts["bending"] < 1e-6 * before.parts["bending"]
+    assert max(abs(f) for f in after.obstacle_forces) < 1e-6
+
+
 # ---------------------------------------------------------------------- 6. aspect ratios, smallest grid
 def _ripple_bending(amplitude, wavelength, length, mu_bend=82.0, n=20001):
     """Exact 2 mu int H^2 dsigma of z = A sin(2 pi u / wavelength) over u in [0, wavelength], times length."""

@@ -1,0 +1,77 @@
+"""The paper's model problem (section 4, Fig. 6) end to end: slow, run by CI's second step.
+
+The account the run must reproduce, with the bounds asserted here:
+bulge at t = 1 s whose tip follows the obstacle; back to the initial surface at t = 2 s;
+invagination until the central tether breaks at t = 2.5-2.6 s; the pins never break;
+a shape like the initial one after the rupture; the same events in float32.
+"""
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+pytestmark = pytest.mark.slow
+
+
+def _experiment():
+    spec = importlib.util.spec_from_file_location("tethered_obstacles", ROOT / "experiments" / "tethered_obstacles.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def float64_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("fig6")
+    summary = _experiment().main(["--out", str(out), "--no-progress"])
+    return out, summary
+
+
+def _records(out: Path) -> list[dict]:
+    return [json.loads(line) for line in (out / "records.jsonl").read_text().splitlines() if line.strip()]
+
+
+def test_fig6_account(float64_run):
+    out, summary = float64_run
+    assert summary["unconverged_steps"] == []
+    # t = 1 s: the bulge's tip has followed the obstacle's 100 nm
+    assert 85.0 < summary["tip_displacement_1s"] < 105.0
+    # t = 2 s: back at the initial surface (the grid's cell is 25 nm)
+    assert summary["hausdorff_t0_t2"] < 2.0
+    # the central tether breaks at about 2.5-2.6 s, and only it
+    assert 2.45 <= summary["rupture_time"] <= 2.7
+    assert [r["obstacle"] for r in summary["ruptures"]] == [0]
+    # after the rupture the shape is similar to the initial one
+    assert summary["hausdorff_t0_final"] < 10.0
+    # elements stay regular
+    assert summary["min_area_ratio"] > 0.4 and summary["max_area_ratio"] < 10.0
+
+
+def test_hysteresis(float64_run):
+    """Pushing out, the obstacle pushes (> 0); pulling back it is held by its tether (< 0) until it breaks."""
+    out, summary = float64_run
+    records = _records(out)
+    t = np.array([r["time"] for r in records])
+    force = np.array([r["obstacle_forces"][0] for r in records])
+    out_phase = force[(t > 0.05) & (t <= 1.0)]
+    assert (np.diff(out_phase) > 0).all() and out_phase[-1] > 5.0  # grows with the bulge
+    before = (t > 2.3) & (t < summary["rupture_time"] - 1e-9)
+    assert (force[before] < 0).all()  # the tether pulls
+    assert force[t >= summary["rupture_time"]] == pytest.approx(0.0, abs=1e-9)  # free after the rupture
+    assert (out / "figures" / "hysteresis.png").stat().st_size > 10_000
+
+
+def test_float32_reaches_the_same_events(float64_run, tmp_path):
+    out64, summary64 = float64_run
+    summary32 = _experiment().main(["--out", str(tmp_path / "f32"), "--dtype", "float32", "--t-end", "2.8",
+                                    "--no-progress"])
+    assert [r["obstacle"] for r in summary32["ruptures"]] == [0]
+    # within one refined sub-step (dt / 4 = 0.025 s) of float64
+    assert abs(summary32["rupture_time"] - summary64["rupture_time"]) <= 0.025 + 1e-9
+    assert abs(summary32["tip_displacement_1s"] - summary64["tip_displacement_1s"]) < 1.0

@@ -76,6 +76,23 @@ BENCHMARKS: list[Benchmark] = [
     # against resolution, and the whole section 4 scene.  One Benchmark(...) each, with a
     # script in this folder that prints a markdown table.
     # ------------------------------------------------------------------
+    Benchmark(
+        "solver",
+        "bench_solver.py",
+        "One quasistatic step of the section 4 scene (tethered_obstacles.toml; steps ending at t = 0.1, 0.6, "
+        "1.5 s), from the same state to the same gradient tolerance: our preconditioned L-BFGS against "
+        "torch.optim.LBFGS (strong Wolfe) and scipy's L-BFGS-B.",
+        args=(),
+        quick_args=("--quick", "--n1", "9", "--n2", "13", "--no-write"),
+    ),
+    Benchmark(
+        "scene",
+        "bench_scene.py",
+        "The section 4 scene: the solver's time per quasistatic step against resolution (relaxation, then "
+        "three 0.1 s steps of the growing bulge), and the whole scene from 0 to 3 s at the shipped resolution.",
+        args=(),
+        quick_args=("--quick",),
+    ),
 ]
 
 

@@ -5,6 +5,7 @@ docs/hard-cases.md says what it guards against.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -41,9 +42,9 @@ def minimal_scene(mu_push: float = 1e3, obstacles=None, **effects) -> Scene:
                             "effects": eff, "obstacles": obstacles})
 
 
-def relax(run):
-    optimizer = PreconditionedLBFGS([run.membrane.control_points], max_iter=SETTINGS.max_inner, grad_tol=1e-8)
-    return solve(run.problem, optimizer, SETTINGS)
+def relax(run, settings=SETTINGS):
+    optimizer = PreconditionedLBFGS([run.membrane.control_points], max_iter=settings.max_inner, grad_tol=1e-8)
+    return solve(run.problem, optimizer, settings)
 
 
 def pressure_force(membrane) -> float:
@@ -58,7 +59,9 @@ def _penetrations(mus):
     depth = []
     for mu in mus:
         run = build(minimal_scene(mu_push=mu))
-        summary = relax(run)
+        # the inner solve stops at the tolerance, so a force balance to 1e-3 of the load needs
+        # max |dE/dX| <= 1e-5 of the force scale (1.6e-5 pN per coordinate, 243 control points)
+        summary = relax(run, dataclasses.replace(SETTINGS, grad_tol=1e-5))
         assert summary.converged, (mu, summary.reason)
         forces = run.problem.obstacle_forces()
         push, d = float(forces["push"][0]), float(forces["distance"][0])
@@ -245,7 +248,9 @@ def test_all_tethers_break_in_one_step_and_the_run_continues():
     anchor = [{"position": [200.0, 200.0, 0.0], "tethered": False}]
     scene = minimal_scene(obstacles=tethered + anchor, volume=None, tether={"mu_tether": 0.1, "f_max": 0.5})
     run = build(scene)
-    records = list(simulate(run.problem, run.motion, t_end=0.3, dt=0.1, settings=SETTINGS, refine_events=False))
+    # without the tether continuation, which would carry the surface along with the 27 nm move
+    settings = dataclasses.replace(SETTINGS, predictor=False)
+    records = list(simulate(run.problem, run.motion, t_end=0.3, dt=0.1, settings=settings, refine_events=False))
     assert all(r.converged for r in records), [r.reason for r in records]
     assert all(math.isfinite(r.energy) and all(map(math.isfinite, r.parts.values())) for r in records)
     assert records[1].tethered == 4 and records[1].ruptures == []
@@ -295,6 +300,32 @@ def test_a_tether_breaks_inside_a_minimization():
     assert before.tethered == 1 and after.tethered == 0
     assert before.parts["bending"] > 0 and after.parts["bending"] < 1e-6 * before.parts["bending"]
     assert max(abs(f) for f in after.obstacle_forces) < 1e-6
+
+
+@pytest.mark.slow
+def test_a_thousand_steps_do_not_drift():
+    """The minimal scene with an obstacle oscillating +-10 nm in z (period 1 s) for 1000 steps of 0.1 s.
+
+    Every period ends at the same obstacle position, so a run without drift comes back to
+    the same state: the energy, the area and the obstacle force at t = k s agree with the
+    first period's, and the elements stay regular.
+    """
+    times = [0.5 * k for k in range(200)]
+    velocities = [[0.0, 0.0, 20.0 if k % 2 == 0 else -20.0] for k in range(200)]
+    obstacles = [{"position": [200.0, 200.0, -5.0], "tethered": False,
+                  "motion": {"kind": "piecewise_velocity", "times": times, "velocities": velocities}}]
+    run = build(minimal_scene(obstacles=obstacles))
+    records = list(simulate(run.problem, run.motion, t_end=100.0, dt=0.1, settings=SETTINGS, refine_events=False))
+    assert len(records) == 1001
+    assert all(r.converged for r in records), [(r.step, r.reason) for r in records if not r.converged][:3]
+    ends = [r for r in records if r.step % 10 == 0 and r.step > 0]  # t = 1, 2, ..., 100 s: the same position
+    first = ends[0]
+    for rec in ends:
+        assert rec.obstacle_positions == pytest.approx(first.obstacle_positions, abs=1e-9)
+        assert rec.energy == pytest.approx(first.energy, rel=1e-3)
+        assert rec.area == pytest.approx(first.area, rel=1e-6)
+        assert rec.obstacle_forces[0] == pytest.approx(first.obstacle_forces[0], rel=1e-2)
+    assert min(r.min_area_ratio for r in records) > 0.5 and max(r.max_area_ratio for r in records) < 2.0
 
 
 # ---------------------------------------------------------------------- 6. aspect ratios, smallest grid

@@ -42,13 +42,16 @@ def test_fig6_account(float64_run):
     assert summary["unconverged_steps"] == []
     # t = 1 s: the bulge's tip has followed the obstacle's 100 nm
     assert 85.0 < summary["tip_displacement_1s"] < 105.0
-    # t = 2 s: back at the initial surface (the grid's cell is 25 nm)
-    assert summary["hausdorff_t0_t2"] < 2.0
+    # t = 2 s: back at the initial surface, to below the 3.1 nm spacing of the distance samples
+    # (cell / 8); the largest distance sits at the free rear edges, the median is below 1 nm
+    assert summary["hausdorff_t0_t2"] < 3.0 and summary["median_distance_t0_t2"] < 1.0
+    assert summary["control_point_change_t2"] > 3 * summary["hausdorff_t0_t2"]  # the control points changed
     # the central tether breaks at about 2.5-2.6 s, and only it
     assert 2.45 <= summary["rupture_time"] <= 2.7
     assert [r["obstacle"] for r in summary["ruptures"]] == [0]
-    # after the rupture the shape is similar to the initial one
-    assert summary["hausdorff_t0_final"] < 10.0
+    # after the rupture the shape is similar to the initial one: the tip, no longer pushed out by
+    # the central obstacle's 2 pN, sits about 19 nm back; elsewhere it is within a few nm
+    assert summary["hausdorff_t0_final"] < 25.0 and summary["median_distance_t0_final"] < 5.0
     # elements stay regular
     assert summary["min_area_ratio"] > 0.4 and summary["max_area_ratio"] < 10.0
 
@@ -69,7 +72,10 @@ def test_hysteresis(float64_run):
 
 def test_float32_reaches_the_same_events(float64_run, tmp_path):
     out64, summary64 = float64_run
+    # float32 resolves the energy to about 1e-7 of its 500 pN nm, so its gradient tolerance is 1e-2
+    # of the force scale (0.025 pN) instead of 1e-3: below that the solves stall on rounding
     summary32 = _experiment().main(["--out", str(tmp_path / "f32"), "--dtype", "float32", "--t-end", "2.8",
+                                    "--grad-tol", "1e-2",
                                     "--no-progress"])
     assert [r["obstacle"] for r in summary32["ruptures"]] == [0]
     # within one refined sub-step (dt / 4 = 0.025 s) of float64

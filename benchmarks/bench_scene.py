@@ -1,0 +1,85 @@
+"""The whole section 4 scene, and the solver's time per quasistatic step against resolution.
+
+    python benchmarks/bench_scene.py [--threads 1] [--quick]
+
+Two tables from one run:
+
+1. time per quasistatic step against resolution: the scene on grids n1 x n2 (the shipped
+   17 x 25 and coarser/finer ones with the same aspect), relaxed at t = 0 and then three
+   steps of 0.1 s (the bulge growing); wall time of the relaxation and the mean per step,
+   L-BFGS iterations per step, energy evaluations per step, the number of unknowns;
+2. the whole scene (experiments/scenes/tethered_obstacles.toml, 0 to 3 s): wall time,
+   steps, iterations, the rupture time.
+
+Thread settings are applied before numpy and torch load.  ``--quick`` uses toy grids and
+a 0.2 s scene (for the tests).
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--quick", action="store_true")
+    args = parser.parse_args(argv)
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[var] = str(args.threads)
+
+    import time
+    from pathlib import Path
+
+    import torch
+
+    from torchmembrane.simulation.build import build
+    from torchmembrane.simulation.loop import simulate
+    from torchmembrane.simulation.scene import Scene, load_scene
+
+    torch.set_num_threads(args.threads)
+    scene_path = Path(__file__).resolve().parents[1] / "experiments" / "scenes" / "tethered_obstacles.toml"
+    base = load_scene(scene_path).to_dict()
+    grids = [(9, 13), (13, 19)] if args.quick else [(9, 13), (13, 19), (17, 25), (25, 37)]
+    steps = 1 if args.quick else 3
+
+    print("| n1 x n2 | unknowns | relaxation (s) | per step (s) | L-BFGS iterations / step | evaluations / step |")
+    print("|---|---|---|---|---|---|")
+    for n1, n2 in grids:
+        data = {**base, "membrane": {**base["membrane"], "n1": n1, "n2": n2}}
+        run = build(Scene.from_dict(data))
+        records, times = [], []
+        start = time.perf_counter()
+        for rec in simulate(run.problem, run.motion, t_end=0.1 * steps, dt=0.1, settings=run.settings,
+                            reparametrizer=run.reparametrizer, refine_events=False):
+            times.append(time.perf_counter() - start)
+            records.append(rec)
+            start = time.perf_counter()
+        later = records[1:]
+        print(f"| {n1} x {n2} | {run.membrane.control_points.shape[0] * run.membrane.control_points.shape[1]} "
+              f"| {times[0]:.2f} | {sum(times[1:]) / len(later):.2f} "
+              f"| {sum(r.iterations for r in later) / len(later):.0f} | {sum(r.evaluations for r in later) / len(later):.0f} |")
+        sys.stdout.flush()
+
+    t_end = 0.2 if args.quick else base["time"]["t_end"]
+    data = {**base, "time": {**base["time"], "t_end": t_end}}
+    if args.quick:
+        data["membrane"] = {**base["membrane"], "n1": 9, "n2": 13}
+    run = build(Scene.from_dict(data))
+    start = time.perf_counter()
+    records = list(simulate(run.problem, run.motion, t_end=t_end, dt=data["time"]["dt"], settings=run.settings,
+                            reparametrizer=run.reparametrizer))
+    wall = time.perf_counter() - start
+    ruptures = [(r.time, i) for r in records for i in r.ruptures]
+    print()
+    print("| scene | grid | simulated (s) | steps | wall (s) | L-BFGS iterations | unconverged steps | ruptures (t, obstacle) |")
+    print("|---|---|---|---|---|---|---|---|")
+    m = data["membrane"]
+    print(f"| tethered_obstacles | {m['n1']} x {m['n2']}, {m['rule']} q={m['q']} | {t_end:g} | {len(records)} | {wall:.1f} "
+          f"| {sum(r.iterations for r in records)} | {sum(not r.converged for r in records)} "
+          f"| {', '.join(f'({t:.3f} s, {i})' for t, i in ruptures) or 'none'} |")
+
+
+if __name__ == "__main__":
+    main()

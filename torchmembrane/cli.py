@@ -25,7 +25,8 @@ def _describe(scene_path: str) -> int:
     m = scene.membrane
     print(f"scene {scene.name!r} ({scene_path})")
     print(f"  membrane: n1 = {m.n1}, n2 = {m.n2}, x_max = {m.x_max} nm, L2 = {m.L2} nm, rule = {m.rule}, q = {m.q}")
-    print(f"  sizes: {mem.grid.num_control} control points ({3 * mem.grid.num_control} unknowns), "
+    unknowns = mem.grid.num_control * (1 if scene.solver.coordinates == "normal" else 3)
+    print(f"  sizes: {mem.grid.num_control} control points ({unknowns} unknowns, {scene.solver.coordinates}), "
           f"{mem.num_points} quadrature points, {len(scene.obstacles)} obstacles "
           f"({sum(o.tethered for o in scene.obstacles)} tethered)")
     print(f"  inputs computed: {', '.join(sorted(problem.requires)) or 'geometry only'}")

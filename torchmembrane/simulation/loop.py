@@ -8,8 +8,9 @@ Per time step (paper section 2-3.1):
    and Volume) and re-projects the contact points, then runs the preconditioned
    L-BFGS from there.  The unknowns (``settings.coordinates``, see
    simulation.coordinates) are re-based at every outer iteration, so their directions
-   follow the shape; the preconditioner is built once per solve and mapped to the
-   re-based unknowns (a cheap sparse product and LU), and the quasi-Newton memory
+   follow the shape; the preconditioner is built at the first outer iteration and
+   again only after an inner solve that ran out of iterations, otherwise it is mapped
+   to the re-based unknowns (a cheap sparse product and LU); the quasi-Newton memory
    starts afresh with it.  A tangential
    friction's reference is the shape at the start of the solve.  The solve stops when
    the largest gradient component is below ``grad_tol`` times the scene's force scale
@@ -164,8 +165,10 @@ def solve(problem: QuasistaticProblem, optimizer: PreconditionedLBFGS, settings:
         return coords.closure(problem.closure)
 
     group = optimizer.param_groups[0]
-    group["grad_tol_abs"] = tol  # the inner solve stops where the outer test would pass
-    hessian = None
+    # the inner solve stops at half the outer tolerance, so that the re-freeze of the next outer
+    # iteration (which moves the gradient a little) still passes the outer test
+    group["grad_tol_abs"] = 0.5 * tol
+    hessian, res = None, None
     for outer in range(settings.max_outer + 1):
         moved = problem.freeze()
         coords.rebase()
@@ -182,8 +185,8 @@ def solve(problem: QuasistaticProblem, optimizer: PreconditionedLBFGS, settings:
             return out
         if outer == settings.max_outer:
             break
-        if hessian is None:  # built once per solve, mapped to the re-based unknowns every outer iteration
-            hessian = problem.hessian()
+        if hessian is None or not res.converged:  # rebuilt only when the last inner solve ran out of
+            hessian = problem.hessian()             # iterations; else re-mapped to the re-based unknowns
         optimizer.set_preconditioner(hessian.factorize(params, reduction=coords.reduction()))
         res = optimizer.step(closure)
         out.outer_iterations += 1

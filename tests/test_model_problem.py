@@ -77,7 +77,7 @@ def test_float32_reaches_the_same_events(float64_run, tmp_path):
     2e3 pN/nm) turns into ~0.1 pN of gradient noise, so the solves run to 1e-1 of the force
     scale (0.25 pN) instead of 1e-3.  The central tether's force grows by ~0.6 pN per 0.1 s
     before it breaks at 2.5 pN, so a 0.25 pN error moves the rupture by up to ~0.15 s
-    (measured: 2.425 s against 2.565 s).
+    (measured: 2.525 s against 2.565 s; 2.425 s before the inner solve stopped at half the tolerance).
     """
     out64, summary64 = float64_run
     summary32 = _experiment().main(["--out", str(tmp_path / "f32"), "--dtype", "float32", "--t-end", "2.8",

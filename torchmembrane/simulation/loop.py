@@ -14,7 +14,7 @@ Per time step (paper section 2-3.1):
    starts afresh with it.  A tangential
    friction's reference is the shape at the start of the solve.  The solve stops when
    the largest gradient component is below ``grad_tol`` times the scene's force scale
-   (the inner L-BFGS stops there too) and no contact point moved more than
+   (the inner L-BFGS stops at half of it) and no contact point moved more than
    ``contact_tol``;
 3. tethers whose tension exceeds F_max break (all of them at once), the optimizer
    forgets its memory and the membrane flows on to the next local minimum; this

@@ -34,7 +34,7 @@ import torch
 from torch import nn
 
 from ..energies.base import integrate
-from ..energies.regularization import symmetric_dirichlet_density
+from ..energies.regularization import MeshRegularity
 from ..geometry.surface import Geometry
 from ..membrane import Membrane
 from ..optim import PreconditionedLBFGS
@@ -83,12 +83,11 @@ class Reparametrizer(nn.Module):
         self.fidelity = float(fidelity)
         self.max_iter = max_iter
         self.points_per_cell = points_per_cell
-        self.register_buffer("ref_metric", reference.metric.detach().clone())
-        self.register_buffer("ref_weights", reference.weights.detach().clone())
+        self.mesh = MeshRegularity(2.0, reference)  # mu_mesh / 2 = 1: the integral itself
 
     def regularity(self, geometry: Geometry) -> torch.Tensor:
         """int [tr(g0^-1 g) + tr(g^-1 g0) - 4] d sigma_0 (nm^2): zero for the initial parametrization."""
-        return integrate(symmetric_dirichlet_density(geometry.metric, self.ref_metric), self.ref_weights)
+        return self.mesh(geometry)
 
     def step(self, membrane: Membrane) -> ReparametrizeResult:
         """Move ``membrane``'s control points in place (see the module docstring)."""

@@ -42,6 +42,7 @@ import math
 import os
 import platform
 import statistics
+import sys
 import time
 from pathlib import Path
 from typing import Callable
@@ -64,6 +65,9 @@ import torch  # noqa: E402
 
 import torchmembrane as tm  # noqa: E402
 from torchmembrane.baselines import cotangent  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # the sibling study modules, also when imported by path
+import model_problem_accuracy  # noqa: E402
 
 TARGETS = (1e-2, 1e-3, 1e-4)
 SIZES = (9, 17, 33, 65, 129)
@@ -100,6 +104,7 @@ class Config:
     threads: int = 1
     clock: str = "wall"
     quick: bool = False
+    out: Path = Path("runs/accuracy_vs_time")  # studies that keep run folders put them under here
 
     def timer(self) -> Callable[[], float]:
         return time.perf_counter if self.clock == "wall" else time.process_time
@@ -206,8 +211,17 @@ def cotangent_variants(sizes) -> str:
 #: name -> study; each returns rows with at least study, case, method, setting, dtype, n, seconds, error
 STUDIES: dict[str, Callable[[Config], list[dict]]] = {
     "bending": bending_study,
-    # the model problem (paper section 4) is added here
+    "model_problem": lambda config: model_problem_accuracy.model_problem_study(config, config.out / "model_problem"),
 }
+#: what a study's time is, and the unit its tables print it in: study -> (label, unit, seconds per unit)
+TIME_LABELS = {
+    "bending": ("energy + gradient time", "ms", 1e-3),
+    model_problem_accuracy.STUDY: ("solver wall time of the whole run", "s", 1.0),
+}
+
+
+def _time_label(study: str) -> tuple[str, str, float]:
+    return TIME_LABELS.get(study, ("time", "s", 1.0))
 
 
 # ---------------------------------------------------------------------- outputs
@@ -282,23 +296,28 @@ GROUPS = {
 def recommendation(rows, targets=TARGETS) -> str:
     lines = ["# Cheapest setting for each accuracy target", "",
              "A setting meets a target at n when its error is at most the target there and at every finer n "
-             "of the sweep.  Times are medians of energy + gradient in one run; the last column is the time "
-             "over that of the cheapest spline setting for the same target.", ""]
+             "of the sweep.  Times: bending, the median of energy + gradient in one run; model problem, the "
+             "solver wall time of the whole run.  The last column is the time over that of the cheapest "
+             "spline setting for the same target.", ""]
     for study, case in _cases(rows):
+        label, unit, scale = _time_label(study)
         lines += [f"## {study}: {case}", "",
-                  "| target | group | setting | dtype | n | time (ms) | error | / cheapest spline |",
+                  f"| target | group | setting | dtype | n | time ({unit}) | error | / cheapest spline |",
                   "|---|---|---|---|---|---|---|---|"]
+        curves = _curves(rows, study, case)
+        groups = {name: accept for name, accept in GROUPS.items()
+                  if any(accept(s, d, c[0]["method"]) for (s, d), c in curves.items())}
         for target in targets:
-            best = {name: cheapest(rows, study, case, target, accept) for name, accept in GROUPS.items()}
+            best = {name: cheapest(rows, study, case, target, accept) for name, accept in groups.items()}
             base = best["spline, any rule"]
             for name, r in best.items():
                 if r is None:
-                    lines.append(f"| {target:.0e} | {name} | not reached up to n = {max(x['n'] for x in rows)} "
-                                 "| | | | | |")
+                    finest = max(x["n"] for c in curves.values() for x in c)
+                    lines.append(f"| {target:.0e} | {name} | not reached up to n = {finest} | | | | | |")
                     continue
                 ratio = f"{r['seconds'] / base['seconds']:.1f}" if base is not None else ""
                 lines.append(f"| {target:.0e} | {name} | {r['setting']} | {r['dtype']} | {r['n']} | "
-                             f"{r['seconds'] * 1e3:.3g} | {r['error']:.1e} | {ratio} |")
+                             f"{r['seconds'] / scale:.3g} | {r['error']:.1e} | {ratio} |")
         lines.append("")
     return "\n".join(lines)
 
@@ -309,26 +328,28 @@ def table(rows) -> str:
     for study, case in _cases(rows):
         curves = _curves(rows, study, case)
         sizes = sorted({r["n"] for c in curves.values() for r in c})
-        lines += [f"## {study}: {case} (relative error / energy + gradient time in ms)", "",
+        label, unit, scale = _time_label(study)
+        lines += [f"## {study}: {case} (relative error / {label} in {unit})", "",
                   "| setting | dtype | " + " | ".join(f"n = {n}" for n in sizes) + " |",
                   "|---|---|" + "---|" * len(sizes)]
         for (setting, dtype), curve in curves.items():
             by_n = {r["n"]: r for r in curve}
-            cells = [f"{by_n[n]['error']:.1e} / {by_n[n]['seconds'] * 1e3:.3g}" if n in by_n else "" for n in sizes]
+            cells = [f"{by_n[n]['error']:.1e} / {by_n[n]['seconds'] / scale:.3g}" if n in by_n else "" for n in sizes]
             lines.append(f"| {setting} | {dtype} | " + " | ".join(cells) + " |")
         lines.append("")
     return "\n".join(lines)
 
 
-def figure(rows, path: Path, targets=TARGETS) -> None:
-    """Error against time, log-log: one column per case, one row per dtype, one curve per setting."""
+def figure(rows, path: Path, targets=TARGETS, by_dtype: bool = True) -> None:
+    """Error against time, log-log: one column per case, one curve per setting, and one row of
+    panels per dtype (``by_dtype``) or every dtype in one panel (float32 curves dashed)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     cases = _cases(rows)
-    dtypes = list(dict.fromkeys(r["dtype"] for r in rows))
+    dtypes = list(dict.fromkeys(r["dtype"] for r in rows)) if by_dtype else [None]
     settings = list(dict.fromkeys(r["setting"] for r in rows if r["method"] != "cotangent"))
     colors = {s: plt.cm.tab10(k % 10) for k, s in enumerate(settings)}
     width = 5.6 * len(cases) + 2.2
@@ -337,24 +358,29 @@ def figure(rows, path: Path, targets=TARGETS) -> None:
         for col, (study, case) in enumerate(cases):
             ax = axes[row][col]
             for (setting, dt), curve in _curves(rows, study, case).items():
-                if dt != dtype:
+                if dtype is not None and dt != dtype:
                     continue
                 baseline = curve[0]["method"] == "cotangent"
+                label = setting if dtype is not None else f"{setting} ({dt})"
                 ax.loglog([r["seconds"] for r in curve], [max(r["error"], 1e-17) for r in curve],
                           color="black" if baseline else colors[setting], lw=2.2 if baseline else 1.3,
-                          marker="s" if baseline else "o", ms=3.5, label=setting)
-                if baseline:
+                          ls="--" if dt == "float32" and dtype is None else "-",
+                          marker="s" if baseline else "o", ms=3.5, label=label)
+                if baseline or dtype is None:
                     for r in curve:
-                        ax.annotate(f"n={r['n']}", (r["seconds"], r["error"]), textcoords="offset points",
+                        ax.annotate(f"n={r['n']}", (r["seconds"], max(r["error"], 1e-17)), textcoords="offset points",
                                     xytext=(4, 3), fontsize=7)
             for t in targets:
                 ax.axhline(t, color="grey", lw=0.6, ls=":")
-            ax.set_title(f"{case} ({study}), {dtype}", fontsize=10)
-            ax.set_xlabel("energy + gradient time (s)")
+            ax.set_title(f"{case} ({study})" + (f", {dtype}" if dtype else ""), fontsize=10)
+            ax.set_xlabel(f"{_time_label(study)[0]} (s)")
             ax.set_ylabel("relative error")
             ax.grid(True, which="major", alpha=0.3)
-    handles, labels = axes[0][0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="center right", fontsize=8, frameon=False)
+    handles, labels = {}, []
+    for ax in axes.flat:  # every curve once, also those a panel lacks
+        for h, lab in zip(*ax.get_legend_handles_labels()):
+            handles.setdefault(lab, h)
+    fig.legend(list(handles.values()), list(handles), loc="center right", fontsize=8, frameon=False)
     threads = sorted({r.get("threads") for r in rows})
     sizes = sorted({r["n"] for r in rows})
     dates = "/".join(sorted({str(r.get("date", datetime.date.today())) for r in rows}))
@@ -388,7 +414,7 @@ def main(argv=None):
     args = parser.parse_args(argv)
     sizes = tuple(args.sizes) if args.sizes else (QUICK_SIZES if args.quick else SIZES)
     repeat = args.repeat if args.repeat is not None else (1 if args.quick else 5)
-    config = Config(sizes=sizes, repeat=repeat, threads=args.threads, clock=args.clock, quick=args.quick)
+    config = Config(sizes=sizes, repeat=repeat, threads=args.threads, clock=args.clock, quick=args.quick, out=args.out)
     if args.render_only:
         rows = read_csv(args.out / "results.csv")
         sizes = tuple(sorted({r["n"] for r in rows}))
@@ -404,27 +430,43 @@ def main(argv=None):
                                ("date", str(datetime.date.today()))):
                 r.setdefault(key, value)
         args.out.mkdir(parents=True, exist_ok=True)
+        measured = {r["study"] for r in rows}
+        if (args.out / "results.csv").exists():  # keep the rows of the studies not run this time
+            rows = [r for r in read_csv(args.out / "results.csv") if r["study"] not in measured] + rows
         write_csv(rows, args.out / "results.csv")
-    figure(rows, args.out / "pareto.png")
+    figures = {}
+    for study in dict.fromkeys(r["study"] for r in rows):
+        suffix = "" if study == "bending" else "_" + study.replace(" ", "_")
+        figures[study] = suffix
+        figure([r for r in rows if r["study"] == study], args.out / f"pareto{suffix}.png", by_dtype=study == "bending")
     text = recommendation(rows)
+    bending_sizes = sorted({r["n"] for r in rows if r["study"] == "bending"})
+
     def seen(key):
         return "/".join(map(str, sorted({r.get(key) for r in rows}, key=str)))
 
     header = (f"Measured {seen('date')} on {os.cpu_count()} cores ({platform.machine()}), "
-              f"{seen('threads')} thread(s), {seen('clock')} clock, median of {seen('repeat')}, "
-              f"n in {list(sizes)}.\n\n")
+              f"{seen('threads')} thread(s), {seen('clock')} clock; bending: median of "
+              f"{'/'.join(map(str, sorted({r['repeat'] for r in rows if r['study'] == 'bending'})))}, "
+              f"n in {bending_sizes}.\n\n")
     (args.out / "recommendation.md").write_text(header + text + "\n")
     (args.out / "table.md").write_text(header + table(rows) + "\n")
-    variants = cotangent_variants(sizes) if "bending" in args.studies else ""
+    variants = cotangent_variants(bending_sizes) if bending_sizes else ""
     if variants:
         (args.out / "cotangent_variants.md").write_text(variants + "\n")
     if args.docs is not None:
         import shutil
 
         args.docs.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(args.out / "pareto.png", args.docs.with_suffix(".png"))
+        images = ""
+        for study, suffix in figures.items():
+            target = args.docs.with_name(args.docs.name + suffix + ".png")
+            shutil.copyfile(args.out / f"pareto{suffix}.png", target)
+            images += f"![error against time, {study}]({target.name})\n\n"
+        measures = (model_problem_accuracy.DESCRIPTION + "\n\n"
+                    if model_problem_accuracy.STUDY in figures else "")
         doc = (f"# What accuracy costs in time\n\nRegenerate with `python experiments/accuracy_vs_time.py "
-               f"--docs {args.docs}`.  {header}![error against time]({args.docs.with_suffix('.png').name})\n\n"
+               f"--docs {args.docs}`.  {header}{images}{measures}"
                + _demote(text) + "\n\n## Error and time of every setting\n\n" + _demote(table(rows)) + "\n\n"
                + _demote(variants) + "\n")
         args.docs.with_suffix(".md").write_text(doc)

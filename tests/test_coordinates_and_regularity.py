@@ -206,6 +206,26 @@ def test_surface_distances_of_a_shifted_sheet():
     assert analysis.control_point_change(a, b) == pytest.approx(5.0)
 
 
+def test_point_to_plane_distances_of_a_lifted_ripple():
+    """z = A sin(2 pi y / L) and the same sheet 2 nm higher: the distance of a point of one to the
+    other is 2 n_z + O(delta^2 kappa) (n_z = 1/sqrt(1 + z'^2)); the nearest sample of a differently
+    sampled surface is up to half a spacing off, the tangent plane there is not."""
+    from torchmembrane.simulation import analysis
+
+    def ripple(lift):
+        return lambda s1, s2: torch.stack([s1, s2, 10.0 * torch.sin(2 * math.pi * s2 / L) + lift], -1)
+
+    a = Membrane.fit(ripple(0.0), 9, 17, L, L, q=2)
+    b = Membrane.fit(ripple(2.0), 17, 17, L, L, q=2)  # another grid: the samples do not line up
+    slope = 10.0 * 2 * math.pi / L
+    low, high = 2.0 / math.sqrt(1 + slope**2), 2.0  # n_z ranges over [1/sqrt(1 + z'^2_max), 1]
+    plane = analysis.surface_distances(a, b, spacing=2.0, point_to_plane=True)
+    assert plane.min() > low - 0.02 and plane.max() < high + 0.02
+    point = analysis.surface_distances(a, b, spacing=2.0)
+    assert point.max() > high + 0.1  # nearest-sample distances carry the sampling error
+    assert analysis.samples_per_edge(a, 2.0) == math.ceil(L / 8 / 2.0)
+
+
 def test_rupture_times_and_force_displacement_from_records():
     from torchmembrane.simulation import analysis
 

@@ -18,14 +18,28 @@ def surface_samples(membrane: Membrane, q: int = 8) -> np.ndarray:
         return membrane.to_trimesh(q=q).vertices
 
 
-def surface_distances(a: Membrane, b: Membrane, q: int = 8) -> np.ndarray:
+def samples_per_edge(membrane: Membrane, spacing: float) -> int:
+    """The q whose samples lie at most ``spacing`` (nm) apart in parameter space: ceil(max(h1, h2) / spacing)."""
+    g = membrane.grid
+    return max(1, int(np.ceil(max(g.h1, g.h2) / spacing)))
+
+
+def surface_distances(a: Membrane, b: Membrane, q: int = 8, spacing: float | None = None,
+                      point_to_plane: bool = False) -> np.ndarray:
     """Distances (nm) from every sample of each surface to the other surface, (Pa + Pb,).
 
     Each sample's nearest neighbour is searched among the other surface's samples and
     their images shifted by +-x_max, so the seam does not count as a gap.  The sample
     spacing (cell size / q) bounds the discretization error of each distance from above.
+    ``spacing`` (nm), if given, picks q per surface (:func:`samples_per_edge`) so that two
+    surfaces of different grids are sampled equally densely.  ``point_to_plane`` measures
+    each distance to the tangent plane at the nearest sample instead of to the sample, so the
+    sampling error falls from about the spacing to about spacing^2 times the curvature.
     """
-    pa, pb = surface_samples(a, q), surface_samples(b, q)
+    qa, qb = (q, q) if spacing is None else (samples_per_edge(a, spacing), samples_per_edge(b, spacing))
+    if point_to_plane:
+        return _point_to_plane_distances(a, b, qa, qb)
+    pa, pb = surface_samples(a, qa), surface_samples(b, qb)
     x_max = float(a.grid.x_max)
 
     def directed(p, r):
@@ -33,6 +47,22 @@ def surface_distances(a: Membrane, b: Membrane, q: int = 8) -> np.ndarray:
         return scipy.spatial.cKDTree(images).query(p)[0]
 
     return np.concatenate([directed(pa, pb), directed(pb, pa)])
+
+
+def _point_to_plane_distances(a: Membrane, b: Membrane, qa: int, qb: int) -> np.ndarray:
+    """Like :func:`surface_distances`, but each distance is |(p - r) . n(r)| to the tangent plane
+    at the nearest sample r of the other surface (n: the mesh's vertex normal there)."""
+    with torch.no_grad():
+        ma, mb = a.to_trimesh(q=qa), b.to_trimesh(q=qb)
+    x_max = float(a.grid.x_max)
+
+    def directed(p, mesh):
+        r, n = np.asarray(mesh.vertices), np.asarray(mesh.vertex_normals)
+        images = np.concatenate([r + [k * x_max, 0.0, 0.0] for k in (-1, 0, 1)])
+        index = scipy.spatial.cKDTree(images).query(p)[1]
+        return np.abs(((p - images[index]) * np.tile(n, (3, 1))[index]).sum(-1))
+
+    return np.concatenate([directed(np.asarray(ma.vertices), mb), directed(np.asarray(mb.vertices), ma)])
 
 
 def hausdorff_distance(a: Membrane, b: Membrane, q: int = 8) -> float:

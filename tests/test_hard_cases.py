@@ -306,9 +306,10 @@ def test_a_tether_breaks_inside_a_minimization():
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason=(
-    "known defect (issue 7): with free xyz control points and a per-step friction the minimal scene's "
-    "parametrization drifts: over 100 periods the shape energy grew monotonically from 5.894 to 6.702 pN nm "
-    "(+14 %) and min sqrt(a)/sqrt(a0) fell to 0.39, while the area (5e-7) and the obstacle force (1 %) held"))
+    "known defect (issue 7): over 100 periods the shape energy grew monotonically from 5.894 to 6.702 pN nm "
+    "(+14 %) and min sqrt(a)/sqrt(a0) fell to 0.39, while the area (5e-7) and the obstacle force (1 %) held.  "
+    "The minimal scene's free edges are held only by the per-step friction, so it creeps even with the obstacle "
+    "still (docs/hard-cases.md)"))
 def test_a_thousand_steps_do_not_drift():
     """The minimal scene with an obstacle oscillating +-10 nm in z (period 1 s) for 1000 steps of 0.1 s.
 

@@ -2,6 +2,7 @@
 
     python experiments/tethered_obstacles.py --out runs/tethered_obstacles [--t-end 3.0] [--n1 17 --n2 25 --q 4]
                                              [--dtype float64] [--grad-tol 2.5e-3] [--resume] [--no-progress]
+                                             [--threads 1]
 
 The central obstacle moves out at 100 nm/s for 1 s and back at 100 nm/s after.  The run
 folder gets everything ``torchmembrane run`` writes (records.jsonl, TensorBoard events,
@@ -164,8 +165,21 @@ def main(argv=None) -> dict:
     parser.add_argument("--grad-tol", type=float)
     parser.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in --out")
     parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument("--threads", type=int, default=1,
+                        help="CPU threads of torch (default 1: faster than 2 on this scene, see README)")
     args = parser.parse_args(argv)
+    if args.threads < 1:
+        parser.error(f"--threads must be >= 1, got {args.threads}")
     scene = scene_from_args(args)
+    previous = torch.get_num_threads()  # restored: main() also runs inside the tests' process
+    torch.set_num_threads(args.threads)
+    try:
+        return _run(args, scene)
+    finally:
+        torch.set_num_threads(previous)
+
+
+def _run(args, scene: Scene) -> dict:
     summary = run_scene(scene, args.out, resume=args.resume, progress=not args.no_progress)
     if summary.get("stopped"):
         print(f"stopped at step {summary['step']}; rerun with --resume to continue", file=sys.stderr)

@@ -135,3 +135,10 @@ def test_tensorboard_scalars_one_value_per_step(run_folder):
     assert [e.value for e in acc.Scalars("energy/total")] == pytest.approx([r["energy"] for r in records], rel=1e-6)
     assert [e.value for e in acc.Scalars("solver/iterations")] == [r["iterations"] for r in records]
     assert [e.value for e in acc.Scalars("tethers/count")] == [0, 0, 0]
+
+
+def test_run_rejects_a_thread_count_below_one(tmp_path):
+    done = cli("run", MINIMAL, "--out", tmp_path / "run", "--threads", "0")
+    assert done.returncode == 2
+    assert "--threads must be >= 1, got 0" in done.stderr
+    assert not (tmp_path / "run").exists()

@@ -74,6 +74,8 @@ def main(argv=None) -> int:
     p.add_argument("--resume", action="store_true", help="continue from the newest valid checkpoint")
     p.add_argument("--device", default=None, help="torch device, e.g. cpu or cuda")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--threads", type=int, default=1,
+                   help="CPU threads of torch (default 1: faster than 2 for the shipped scenes, see README)")
     p = sub.add_parser("describe", help="print the active terms, sizes and the cost of each term")
     p.add_argument("scene")
     p = sub.add_parser("render", help="figures from a run folder")
@@ -82,6 +84,8 @@ def main(argv=None) -> int:
     p.add_argument("folder")
     p.add_argument("--format", choices=("ply", "obj", "stl"), default="ply")
     args = parser.parse_args(argv)
+    if getattr(args, "threads", 1) < 1:
+        parser.error(f"--threads must be >= 1, got {args.threads}")
 
     from .simulation.scene import SceneError
 
@@ -89,11 +93,14 @@ def main(argv=None) -> int:
         if args.command == "run":
             import json
 
+            import torch
+
             from .io.render import render
             from .simulation.runner import run_scene
             from .simulation.scene import load_scene
 
             scene = load_scene(args.scene)  # validated before anything is written
+            torch.set_num_threads(args.threads)
             summary = run_scene(scene, args.out, resume=args.resume, device=args.device, progress=not args.no_progress)
             if not summary.get("stopped"):
                 render(args.out)

@@ -71,11 +71,6 @@ BENCHMARKS: list[Benchmark] = [
         args=("--n", "129", "--q", "4", "--repeat", "5"),
         quick_args=("--n", "9", "--q", "2", "--repeat", "1", "--sizes", "10", "100"),
     ),
-    # ------------------------------------------------------------------
-    # BENCHMARK ENTRIES TO ADD HERE (issue 6): the solver's time per quasistatic step
-    # against resolution, and the whole section 4 scene.  One Benchmark(...) each, with a
-    # script in this folder that prints a markdown table.
-    # ------------------------------------------------------------------
     Benchmark(
         "solver",
         "bench_solver.py",

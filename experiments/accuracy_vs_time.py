@@ -1,10 +1,11 @@
 """What accuracy costs in time: error against the wall time of energy + gradient.
 
     python experiments/accuracy_vs_time.py [--out runs/accuracy_vs_time] [--quick]
-        [--threads 1] [--repeat 5] [--clock wall] [--sizes 9 17 33 65 129] [--studies bending]
+        [--threads 1] [--repeat 5] [--clock wall] [--sizes 9 17 33 65 129] [--studies bending model_problem]
 
-Writes ``results.csv`` (one row per setting), ``pareto.png`` (error against time, log-log,
-one panel per case and dtype, one curve per rule), ``table.md`` (error and time of every
+Writes ``results.csv`` (one row per setting), ``pareto.png`` (bending: error against time,
+log-log, one panel per case and dtype, one curve per rule), ``pareto_model_problem.png``
+(one panel per case, every dtype in it), ``table.md`` (error and time of every
 setting), ``cotangent_variants.md`` (the baseline's error with each choice of vertex
 areas and of the free edges) and ``recommendation.md`` (the cheapest setting for each accuracy target, also
 printed) into ``--out``.
@@ -23,6 +24,12 @@ case), its ``method`` and ``setting`` (one curve per setting and dtype), the res
   baseline (torchmembrane.baselines.cotangent, vertices fn(s) on the same parameter grid,
   mixed areas, extrapolated boundary rows) is timed on its Willmore energy + mesh-area
   penalty, forward + backward, in the same interleaved rounds.
+* ``model_problem``: the section 4 scene over resolution, rule, dtype and solver
+  tolerance against a fine reference run (experiments/model_problem_accuracy.py; its run
+  folders go to ``OUT/model_problem`` and are reused, about 40 min on one thread when
+  none exists).  Its time is the solver wall time of the whole run.
+
+Running a subset of the studies keeps the other studies' rows of ``OUT/results.csv``.
 
 Timing: every job of one (case, n) is warmed up once, then the jobs run in interleaved
 rounds (``--repeat`` of them) and the median is kept, so a busy machine slows all alike.

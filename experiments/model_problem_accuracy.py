@@ -19,9 +19,10 @@ Errors are measured against a reference run (finest grid, tightest tolerance, fl
   bulk of the surface).
 
 The time of a setting is the summed solver wall time of its run (``summary.json``
-``wall_time``), without the reading and writing of outputs.  Convergence of the reference
-is shown by the curve of the reference's own rule and tolerance on coarser grids (the
-``reference check`` rows of the table): its error should fall as the grid is refined.
+``wall_time``), without the reading and writing of outputs.  Whether the reference is
+converged is checked by the curve of its own rule and tolerance on coarser grids
+(``radon7 q=1, tol 0.0001``): its errors should fall as the grid is refined (for the
+rupture time and the largest shape distance they do not; see the README).
 """
 from __future__ import annotations
 
@@ -31,13 +32,12 @@ from pathlib import Path
 
 import numpy as np
 
-from torchmembrane.io.render import membrane_at, read_records
+from tethered_obstacles import SCENE, fig6_account  # a sibling script: the section 4 account
+from torchmembrane.io.render import membrane_at
 from torchmembrane.simulation import analysis
 from torchmembrane.simulation.runner import run_scene
 from torchmembrane.simulation.scene import Scene, load_scene
 
-SCENE = Path(__file__).resolve().parent / "scenes" / "tethered_obstacles.toml"
-CENTRAL = 0
 TRAVEL = 100.0  # nm, the central obstacle's travel out and back
 SPACING = 2.0  # nm, sample spacing of the point-to-plane surface distances (the median moved < 0.01 nm from 4 to 1 nm)
 STUDY = "model problem"
@@ -52,8 +52,9 @@ the central tether, |t - t_ref| / t_ref (ruptures are resolved to the cut steps 
 under ~7e-3 are not resolved); the final shape, the Hausdorff distance at t = 3 s over the obstacle's
 travel of 100 nm (it sits at the free rear edges), and the median of the same distances (the bulk of the
 surface).  Time is the solver wall time of the whole run.  The curve `radon7 q=1, tol 0.0001` is
-the reference's own setting on coarser grids: its errors falling with h is the check that the reference
-is converged."""
+the reference's own setting on coarser grids: whether its errors fall with h is the check that the
+reference is converged (for the rupture time and the largest shape distance they do not fall far
+enough to certify 1e-2; see the README)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -114,16 +115,10 @@ def run_setting(setting: Setting, folder: Path, t_end: float | None = None, prog
         if summary.get("stopped"):
             raise RuntimeError(f"{folder}: the run was stopped at step {summary['step']}; run again to resume")
     summary = json.loads(summary_path.read_text())
-    records = read_records(folder)
-    times = np.array([r["time"] for r in records])
-    start, final = membrane_at(folder, 0), membrane_at(folder, len(records) - 1)
-    one = int(np.argmin(np.abs(times - 1.0)))
-    tip = None
-    if abs(times[one] - 1.0) < 1e-6:
-        tip = analysis.tip_position(membrane_at(folder, one)) - analysis.tip_position(start)
-    return dict(folder=folder, final=final, tip=tip, rupture=analysis.rupture_times(records).get(CENTRAL),
-                seconds=float(summary["wall_time"]), steps=int(summary["steps"]),
-                unconverged=len(summary["unconverged_steps"]), final_time=float(times[-1]))
+    account = fig6_account(folder)
+    return dict(final=membrane_at(folder, summary["steps"] - 1), tip=account["tip_displacement_1s"],
+                rupture=account["rupture_time"], seconds=float(summary["wall_time"]), steps=int(summary["steps"]),
+                unconverged=len(summary["unconverged_steps"]))
 
 
 def errors(result: dict, reference: dict) -> dict[str, float]:
@@ -156,15 +151,15 @@ def model_problem_study(config, out: Path) -> list[dict]:
                              points=result["final"].num_points,
                              seconds=result["seconds"], error=error, repeat=1,
                              steps=result["steps"], unconverged=result["unconverged"],
-                             reference=reference_setting.slug,
-                             value=_value(case, result), exact=_value(case, reference)))
+                             reference=reference_setting.slug, **_values(case, result, reference, error)))
     return rows
 
 
-def _value(case: str, result: dict) -> float:
-    """The measured quantity behind a case's error (nm, s, or the run's final time for the shape)."""
-    if case == "tip displacement at 1 s":
-        return result["tip"] if result["tip"] is not None else float("nan")
-    if case == "rupture time":
-        return result["rupture"] if result["rupture"] is not None else float("nan")
-    return result["final_time"]
+def _values(case: str, result: dict, reference: dict, error: float) -> dict[str, float]:
+    """The quantities behind a case's error: ``value`` and the reference's ``exact`` (nm or s;
+    for the shape cases the distance in nm, against 0)."""
+    key = {"tip displacement at 1 s": "tip", "rupture time": "rupture"}.get(case)
+    if key is None:
+        return dict(value=error * TRAVEL, exact=0.0)
+    nan = float("nan")
+    return dict(value=nan if result[key] is None else result[key], exact=nan if reference[key] is None else reference[key])

@@ -37,30 +37,18 @@ def surface_distances(a: Membrane, b: Membrane, q: int = 8, spacing: float | Non
     sampling error falls from about the spacing to about spacing^2 times the curvature.
     """
     qa, qb = (q, q) if spacing is None else (samples_per_edge(a, spacing), samples_per_edge(b, spacing))
-    if point_to_plane:
-        return _point_to_plane_distances(a, b, qa, qb)
-    pa, pb = surface_samples(a, qa), surface_samples(b, qb)
-    x_max = float(a.grid.x_max)
-
-    def directed(p, r):
-        images = np.concatenate([r + [k * x_max, 0.0, 0.0] for k in (-1, 0, 1)])
-        return scipy.spatial.cKDTree(images).query(p)[0]
-
-    return np.concatenate([directed(pa, pb), directed(pb, pa)])
-
-
-def _point_to_plane_distances(a: Membrane, b: Membrane, qa: int, qb: int) -> np.ndarray:
-    """Like :func:`surface_distances`, but each distance is |(p - r) . n(r)| to the tangent plane
-    at the nearest sample r of the other surface (n: the mesh's vertex normal there)."""
     with torch.no_grad():
         ma, mb = a.to_trimesh(q=qa), b.to_trimesh(q=qb)
     x_max = float(a.grid.x_max)
 
-    def directed(p, mesh):
-        r, n = np.asarray(mesh.vertices), np.asarray(mesh.vertex_normals)
-        images = np.concatenate([r + [k * x_max, 0.0, 0.0] for k in (-1, 0, 1)])
-        index = scipy.spatial.cKDTree(images).query(p)[1]
-        return np.abs(((p - images[index]) * np.tile(n, (3, 1))[index]).sum(-1))
+    def directed(p, mesh):  # from the points p (P, 3) to the samples of mesh and their +-x_max images
+        shifts = [np.array([k * x_max, 0.0, 0.0]) for k in (-1, 0, 1)]
+        images = np.concatenate([np.asarray(mesh.vertices) + shift for shift in shifts])
+        dist, index = scipy.spatial.cKDTree(images).query(p)
+        if not point_to_plane:
+            return dist
+        normals = np.tile(np.asarray(mesh.vertex_normals), (3, 1))[index]
+        return np.abs(((p - images[index]) * normals).sum(-1))
 
     return np.concatenate([directed(np.asarray(ma.vertices), mb), directed(np.asarray(mb.vertices), ma)])
 

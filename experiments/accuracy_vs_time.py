@@ -383,7 +383,7 @@ def figure(rows, path: Path, targets=TARGETS, by_dtype: bool = True) -> None:
             ax.set_xlabel(f"{_time_label(study)[0]} (s)")
             ax.set_ylabel("relative error")
             ax.grid(True, which="major", alpha=0.3)
-    handles, labels = {}, []
+    handles = {}
     for ax in axes.flat:  # every curve once, also those a panel lacks
         for h, lab in zip(*ax.get_legend_handles_labels()):
             handles.setdefault(lab, h)
@@ -424,7 +424,6 @@ def main(argv=None):
     config = Config(sizes=sizes, repeat=repeat, threads=args.threads, clock=args.clock, quick=args.quick, out=args.out)
     if args.render_only:
         rows = read_csv(args.out / "results.csv")
-        sizes = tuple(sorted({r["n"] for r in rows}))
     else:
         previous = torch.get_num_threads()  # restored: main() may run inside another process (the tests)
         torch.set_num_threads(args.threads)

@@ -39,7 +39,7 @@ from torchmembrane.simulation.runner import run_scene
 from torchmembrane.simulation.scene import Scene, load_scene
 
 TRAVEL = 100.0  # nm, the central obstacle's travel out and back
-SPACING = 2.0  # nm, sample spacing of the point-to-plane surface distances (the median moved < 0.01 nm from 4 to 1 nm)
+SPACING = 2.0  # nm, sample spacing of the point-to-plane surface distances (their error ~ spacing^2 x curvature)
 STUDY = "model problem"
 CASES = ("tip displacement at 1 s", "rupture time", "final shape", "final shape, median distance")
 #: the errors and the reference, for the generated docs

@@ -65,3 +65,19 @@ def test_tethered_obstacles_script_writes_the_run_folder(tmp_path):
     assert len(with_obstacles.vertices) > len(membrane.vertices)  # five spheres added
     for name in ("fig6.png", "hysteresis.png", "forces.png"):
         assert (out / "figures" / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_drift_probe_with_a_still_obstacle_balances_the_pressure():
+    """experiments/drift_probe.py --periods 1 --amplitude 0: every solve converges and the obstacle,
+    which alone holds the sheet, carries the pressure on the sheet's projected area, mu_vol L (y1 - y0)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("drift_probe", ROOT / "experiments" / "drift_probe.py")
+    probe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(probe)
+    lines = probe.main(["--periods", "1", "--amplitude", "0"])
+    assert [line["step"] for line in lines] == [0, 10]
+    for line in lines:
+        assert line["converged"]
+        projected = probe.L * (line["edge_y"][1] - line["edge_y"][0])
+        assert abs(line["force"] - 1e-5 * projected) < 5e-3 * line["force"]

@@ -5,15 +5,15 @@ import pytest
 import torch
 
 import torchmembrane as tm
-from torchmembrane.energies import AreaGlobal, AreaLocal, Bending, EnergyInputs, EnergySum
+from torchmembrane.energies import AreaGlobal, AreaLocal, Bending, EnergyInputs, EnergySum, Tension
 from torchmembrane.surfaces import CylinderPatch, Hairpin, SinusoidalSheet
 from torchmembrane.testing import gradcheck_energy, perturbed_membrane, rigidly_moved
 
 
 @pytest.mark.parametrize(
     "term",
-    [Bending(3.0), AreaGlobal(1e-3, 9000.0), AreaLocal(1e-3, reference=1.0, alpha=0.98, beta=1.02)],
-    ids=["bending", "area_global", "area_local"],
+    [Bending(3.0), AreaGlobal(1e-3, 9000.0), AreaLocal(1e-3, reference=1.0, alpha=0.98, beta=1.02), Tension(0.02)],
+    ids=["bending", "area_global", "area_local", "tension"],
 )
 def test_gradcheck(term):
     mem = perturbed_membrane(5, 5, amplitude=4.0, seed=7, q=2)
@@ -77,6 +77,32 @@ def test_area_penalties_hand_derived():
     torch.testing.assert_close(value, torch.tensor(0.36 * area / 2, dtype=torch.float64))
 
 
+def test_tension_is_sigma_times_the_exact_area():
+    """sigma A on the hairpin (exact area: two flat strips and a half cylinder) and the stretched sheet."""
+    hp = Hairpin()
+    mem = tm.Membrane.fit(hp.fn, 9, 65, hp.L1, hp.L2, rule="gauss", order=5, q=1)
+    exact = hp.L1 * (2 * hp.flat + hp.turn)  # the arc length of the profile is L2 = 2 flat + turn
+    assert Tension(0.03)(mem()).item() == pytest.approx(0.03 * exact, rel=1e-6)
+    sheet = tm.Membrane(6, 5, 200.0, 100.0)
+    with torch.no_grad():
+        sheet.control_points[..., 1] *= 3.0
+    assert Tension(0.02)(sheet()).item() == pytest.approx(0.02 * 3 * 200.0 * 100.0, rel=1e-12)
+
+
+def test_tension_pulls_the_free_edges_in_with_sigma_per_length():
+    """On a flat sheet sigma int d sigma only changes where the edges move: dE/dX sums to +sigma L1
+    in y over the control rows at s2 = L2 and to -sigma L1 over those at s2 = 0 (the box splines
+    sum to one), and nothing in the interior or in x and z."""
+    sigma, L1, L2 = 0.02, 200.0, 100.0
+    sheet = tm.Membrane(9, 6, L1, L2)
+    (grad,) = torch.autograd.grad(Tension(sigma)(sheet()), sheet.control_points)  # (n1 - 1, n2 + 2, 3)
+    rows = grad.sum(0)  # (n2 + 2, 3)
+    assert rows[-3:, 1].sum().item() == pytest.approx(sigma * L1, rel=1e-12)
+    assert rows[:3, 1].sum().item() == pytest.approx(-sigma * L1, rel=1e-12)
+    assert rows[3:-3].abs().max().item() < 1e-12
+    assert grad[..., [0, 2]].abs().max().item() < 1e-12
+
+
 def test_area_local_from_geometry_is_zero_at_the_reference():
     mem = perturbed_membrane(5, 5, amplitude=4.0)
     geo = mem()
@@ -101,6 +127,7 @@ def test_energy_sum_returns_named_parts():
         (lambda: Bending(float("inf")), "mu_bend must be finite"),
         (lambda: AreaGlobal(0.0, 1.0), "mu_area must be > 0"),
         (lambda: AreaGlobal(1.0, -5.0), "target_area must be > 0"),
+        (lambda: Tension(0.0), "sigma must be > 0"),
         (lambda: AreaLocal(1.0, alpha=1.2, beta=2.0), "alpha < 1 < beta"),
         (lambda: AreaLocal(1.0, reference=torch.tensor([1.0, -1.0])), "must be positive"),
         (lambda: EnergySum(), "at least one term"),

@@ -159,3 +159,26 @@ def test_no_second_derivatives_without_a_curvature_term():
     problem.set_friction_reference()
     total, parts = problem()
     assert _torch.isfinite(total) and "bending" not in parts
+
+
+def test_tension_switched_on_is_built_after_the_area_term():
+    data = minimal_dict()
+    data["effects"]["tension"] = {"sigma": 0.02}
+    problem = build(Scene.from_dict(data)).problem
+    assert list(problem.energy.terms) == ["bending", "area", "tension", "push", "volume", "rear", "friction"]
+    total, parts = exercise(problem)
+    assert parts["tension"].item() == pytest.approx(0.02 * float(problem.membrane().area), rel=1e-12)
+    assert_sum_of_parts(problem, total, parts)
+
+
+def test_edges_switched_on_hold_the_initial_boundary():
+    data = minimal_dict()
+    data["effects"]["edges"] = {"mu_edge": 100.0}
+    problem = build(Scene.from_dict(data)).problem
+    assert list(problem.energy.terms) == ["bending", "area", "push", "volume", "rear", "edges", "friction"]
+    with torch.no_grad():
+        start = problem.membrane.boundary().points
+    torch.testing.assert_close(problem.energy.terms["edges"].ref_points, start, rtol=0.0, atol=0.0)
+    total, parts = exercise(problem)
+    assert parts["edges"].item() == 0.0  # nothing has moved yet
+    assert_sum_of_parts(problem, total, parts)

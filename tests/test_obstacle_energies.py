@@ -1,4 +1,4 @@
-"""Obstacles, Push, Tether, Pull, Volume and RearBoundary: gradients, exact cases, bad input."""
+"""Obstacles, Push, Tether, Pull, Volume, RearBoundary and EdgeHold: gradients, exact cases, bad input."""
 import math
 
 import numpy as np
@@ -8,6 +8,7 @@ import torch
 import torchmembrane as tm
 from torchmembrane.energies import (
     Bending,
+    EdgeHold,
     EnergyInputs,
     EnergySum,
     Pull,
@@ -235,6 +236,56 @@ def test_gradcheck_rear_boundary(direction):
     mem = perturbed_membrane(5, 5, amplitude=3.0, seed=6, q=2)
     term = RearBoundary(0.5, direction=direction)
     assert gradcheck_energy(mem, lambda m: term(EnergyInputs(geometry=m(), boundary=m.boundary())))
+
+
+# ---------------------------------------------------------------- EdgeHold
+def test_edge_hold_is_zero_at_the_start_and_charges_a_translation():
+    """Moving the sheet rigidly by v costs mu |v|^2 times the length of both edges (2 x_max)."""
+    mem = tm.Membrane(5, 5, X_MAX, 80.0, q=2)
+    term = EdgeHold(2.0, mem.boundary())
+    assert term(EnergyInputs(geometry=mem(), boundary=mem.boundary())).item() == 0.0
+    v = torch.tensor([0.5, -1.5, 2.0], dtype=torch.float64)
+    with torch.no_grad():
+        mem.control_points += v
+    length = float(term.ref_weights.sum())
+    assert length == pytest.approx(2 * X_MAX, rel=1e-12)  # the edges s2 = 0 and L2 of the flat sheet
+    energy = term(EnergyInputs(geometry=mem(), boundary=mem.boundary()))
+    assert energy.item() == pytest.approx(2.0 * float(v @ v) * length, rel=1e-12)
+
+
+def test_gradcheck_edge_hold():
+    mem = perturbed_membrane(5, 5, amplitude=3.0, seed=6, q=2)
+    with torch.no_grad():
+        reference = perturbed_membrane(5, 5, amplitude=3.0, seed=9, q=2).boundary()
+    term = EdgeHold(0.5, reference)
+    assert gradcheck_energy(mem, lambda m: term(EnergyInputs(geometry=m(), boundary=m.boundary())))
+
+
+def test_edge_hold_hessian_block_is_exact():
+    """The preconditioner adds 2 mu sum_k w0_k (phi_k phi_k^T) kron I, the exact Hessian (the term is quadratic)."""
+    from torchmembrane.simulation.problem import QuasistaticProblem
+
+    mem = perturbed_membrane(4, 4, amplitude=3.0, seed=6, q=2)
+    term = EdgeHold(3.0, mem.boundary())
+    with_edges = QuasistaticProblem(mem, {"bending": Bending(1.0), "edges": term}).hessian().matrix
+    without = QuasistaticProblem(mem, {"bending": Bending(1.0)}).hessian().matrix
+    dense = (with_edges - without).toarray()
+    x0 = mem.control_points.detach().clone()
+
+    def gradient() -> np.ndarray:  # dE/dX in the C-order flattening (3C,)
+        (grad,) = torch.autograd.grad(term(EnergyInputs(geometry=None, boundary=mem.boundary())), mem.control_points)
+        return grad.reshape(-1).numpy()
+
+    columns = []  # the energy is quadratic: column i of the Hessian is grad(x0 + e_i) - grad(x0)
+    for i in range(x0.numel()):
+        with torch.no_grad():
+            mem.control_points.copy_(x0)
+            mem.control_points.view(-1)[i] += 1.0
+        columns.append(gradient())
+    with torch.no_grad():
+        mem.control_points.copy_(x0)
+    exact = torch.tensor(np.stack(columns, 1) - gradient()[:, None])
+    np.testing.assert_allclose(dense, exact.numpy(), atol=1e-10 * np.abs(exact.numpy()).max())
 
 
 # ---------------------------------------------------------------- composition and bad input

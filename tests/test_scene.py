@@ -143,10 +143,11 @@ def test_dict_round_trip():
         "membrane": {"n1": 5, "n2": 4, "x_max": 100.0, "q": 2, "rule": "gauss", "order": 3,
                      "initial": {"shape": "hairpin", "flat": 20.0, "turn": 50.0, "tip_y": 12.5}},
         "effects": {
-            "bending": {"mu_bend": 82.0}, "area": {"mu_area": 1e-3},
+            "bending": {"mu_bend": 82.0}, "area": {"mu_area": 1e-3}, "tension": {"sigma": 0.02},
             "area_local": {"mu_area_local": 1e-3, "alpha": 0.5, "beta": 2.0}, "push": {"mu_push": 1e3},
             "tether": {"mu_tether": 1.0, "f_max": 10.0}, "pull": {"mu_pull": 0.01}, "volume": {"mu_vol": 1e-4},
-            "rear": {"mu_rear": 100.0, "direction": [0.0, 0.6, 0.8]}, "tangential": {"mu_tan": 1e-2},
+            "rear": {"mu_rear": 100.0, "direction": [0.0, 0.6, 0.8]}, "edges": {"mu_edge": 100.0},
+            "tangential": {"mu_tan": 1e-2},
             "leading_edge": {"mu_le_bend": 1e5, "width": 20.0},
         },
         "obstacles": [
@@ -298,6 +299,8 @@ def test_non_positive_moduli_are_refused(tmp_path, key, value, field):
     ("[effects.area]\nmu_area = 0.0", "effects.area.mu_area"),
     ("[effects.push]\nmu_push = -2.0", "effects.push.mu_push"),
     ("[effects.pull]\nmu_pull = 0", "effects.pull.mu_pull"),
+    ("[effects.tension]\nsigma = -0.02", "effects.tension.sigma"),
+    ("[effects.edges]\nmu_edge = 0.0", "effects.edges.mu_edge"),
     ("[effects.volume]\nmu_vol = -1e-3", "effects.volume.mu_vol"),
     ("[effects.tangential]\nmu_tan = 0.0", "effects.tangential.mu_tan"),
     ("[effects.area_local]\nmu_area_local = 0.0\nalpha = 0.5\nbeta = 2.0", "effects.area_local.mu_area_local"),

@@ -1,4 +1,10 @@
-"""Area penalties of the paper, section 3.1 (Penalty 2) and 3.2 (local area)."""
+"""Area terms: the paper's penalties, section 3.1 (Penalty 2) and 3.2 (local area), and a surface tension.
+
+The tension term is not in the paper: sigma int d sigma is the tension part of the
+Helfrich energy, a membrane that exchanges area with a lipid reservoir at tension sigma
+(Derenyi, Julicher and Prost, PRL 88, 238101 (2002)).  It is what a tube pulled from a
+sheet needs: the tube's area is drawn from the reservoir, not from the sheet's edges.
+"""
 from __future__ import annotations
 
 import torch
@@ -35,6 +41,35 @@ class AreaGlobal(nn.Module):
 
     def extra_repr(self) -> str:
         return f"mu_area={self.mu_area}, target_area={self.target_area}"
+
+
+def tension_energy(area: torch.Tensor, sigma: float) -> torch.Tensor:
+    """sigma A (pN nm for sigma in pN/nm and A in nm^2)."""
+    return sigma * area
+
+
+class Tension(nn.Module):
+    """E_tension = sigma int d sigma: a constant surface tension (see the module docstring).
+
+    Its force is -sigma 2 H n per area (the Laplace pressure) plus the pull sigma a_n per
+    length at the free edges, so the edges have to be held (anchors, a rear penalty, or
+    normal unknowns that cannot move them in the plane).
+
+    Args:
+        sigma: surface tension in pN/nm (cell membranes: about 0.003-0.3 pN/nm).
+    """
+
+    requires = frozenset()
+
+    def __init__(self, sigma: float):
+        super().__init__()
+        self.sigma = _checks.positive("sigma", sigma)
+
+    def forward(self, inputs: Geometry | EnergyInputs) -> torch.Tensor:
+        return tension_energy(geometry_of(inputs).weights.sum(), self.sigma)
+
+    def extra_repr(self) -> str:
+        return f"sigma={self.sigma}"
 
 
 def local_area_density(area_element: torch.Tensor, reference: torch.Tensor, alpha: float, beta: float) -> torch.Tensor:

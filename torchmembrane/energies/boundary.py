@@ -1,4 +1,5 @@
-"""The rear-boundary penalty (section 3.1, Penalty 3; general direction section 5.1).
+"""Boundary penalties: the rear boundary in a plane (section 3.1, Penalty 3; general direction
+section 5.1), and edges held where they started (not in the paper).
 
 The rear boundary Gamma_r (s2 = 0 and s2 = L2 together) should lie in one plane
 r . d = c; the penalty is the spread of the heights r . d about their mean,
@@ -61,3 +62,45 @@ class RearBoundary(nn.Module):
 
     def extra_repr(self) -> str:
         return f"mu_rear={self.mu_rear}, direction={self.direction.tolist()}"
+
+
+def edge_hold_penalty(points: torch.Tensor, reference: torch.Tensor, weights: torch.Tensor,
+                      mu_edge: float) -> torch.Tensor:
+    """mu int |r - r0|^2 ds0 for boundary points r (B, 3), r0 (B, 3) and length weights ds0 (B,), in pN nm."""
+    return mu_edge * integrate(((points - reference) ** 2).sum(-1), weights)
+
+
+class EdgeHold(nn.Module):
+    """P_edge = mu_edge int_{Gamma_r} |r(s) - r0(s)|^2 ds0: the free edges pinned to their start.
+
+    A boundary condition the paper does not use: the edge curves s2 = 0 and s2 = L2 held
+    at the positions r0 they had in the initial shape (a frame holding the sheet), their
+    slope left free.  With it a sheet has one equilibrium per obstacle position, the edges
+    carry the reaction of the tension, and together with a mesh regularity the
+    parametrization has no free translation.  r0 and ds0 are buffers taken at
+    construction from the boundary samples of the initial shape.
+
+    Args:
+        mu_edge: weight in pN/nm^2 (a stiff spring: 1e2 holds the edges to 1e-4 nm against
+            a tension of 0.01 pN/nm).
+        boundary: the initial shape's ``membrane.boundary()`` (same points per cell as
+            the problem's).
+    """
+
+    requires = frozenset({"boundary"})
+
+    def __init__(self, mu_edge: float, boundary):
+        super().__init__()
+        self.mu_edge = _checks.positive("mu_edge", mu_edge)
+        self.register_buffer("ref_points", boundary.points.detach().clone())
+        self.register_buffer("ref_weights", boundary.weights.detach().clone())
+
+    def forward(self, inputs: EnergyInputs) -> torch.Tensor:
+        boundary = required(inputs, "boundary", "EdgeHold")
+        if boundary.points.shape != self.ref_points.shape:
+            raise ValueError(f"EdgeHold holds {self.ref_points.shape[0]} boundary points but got "
+                             f"{boundary.points.shape[0]}; sample both with the same points per cell")
+        return edge_hold_penalty(boundary.points, self.ref_points, self.ref_weights, self.mu_edge)
+
+    def extra_repr(self) -> str:
+        return f"mu_edge={self.mu_edge}, points={self.ref_points.shape[0]}"

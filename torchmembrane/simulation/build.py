@@ -44,14 +44,20 @@ class Run:
     reparametrizer: Reparametrizer | None = None
 
 
-def build_terms(scene: Scene, geometry) -> dict:
-    """Energy terms of the effects present in the scene, in a fixed order."""
+def build_terms(scene: Scene, geometry, boundary=None) -> dict:
+    """Energy terms of the effects present in the scene, in a fixed order.
+
+    ``geometry`` and ``boundary`` (``membrane()`` and ``membrane.boundary()``) are the initial
+    shape's; the boundary is needed only by [effects.edges].
+    """
     eff = scene.effects
     terms = {}
     if eff.bending is not None:
         terms["bending"] = energies.Bending(eff.bending.mu_bend)
     if eff.area is not None:
         terms["area"] = energies.AreaGlobal(eff.area.mu_area, float(geometry.area))
+    if eff.tension is not None:
+        terms["tension"] = energies.Tension(eff.tension.sigma)
     if eff.area_local is not None:
         terms["area_local"] = energies.AreaLocal.from_geometry(geometry, eff.area_local.mu_area_local,
                                                                eff.area_local.alpha, eff.area_local.beta)
@@ -69,6 +75,10 @@ def build_terms(scene: Scene, geometry) -> dict:
         terms["volume"] = energies.Volume(eff.volume.mu_vol)
     if eff.rear is not None:
         terms["rear"] = energies.RearBoundary(eff.rear.mu_rear, eff.rear.direction)
+    if eff.edges is not None:
+        if boundary is None:
+            raise ValueError("[effects.edges] needs the initial shape's boundary samples")
+        terms["edges"] = energies.EdgeHold(eff.edges.mu_edge, boundary)
     if eff.tangential is not None:
         terms["friction"] = TangentialFriction(eff.tangential.mu_tan)
     if eff.mesh is not None:
@@ -87,6 +97,7 @@ def build(scene: Scene, device: torch.device | str | None = None) -> Run:
                             q=cfg.q, rule=cfg.rule, order=cfg.order, dtype=dtype, device=device)
     with torch.no_grad():
         geometry = membrane()
+        boundary = membrane.boundary()
     sa = geometry.area_element
     worst = int(torch.argmin(sa))
     if not bool(torch.isfinite(sa).all()) or float(sa[worst]) <= 1e-8 * float(sa.mean()):
@@ -95,7 +106,7 @@ def build(scene: Scene, device: torch.device | str | None = None) -> Run:
             f"membrane.initial: the initial shape is degenerate near s = ({s[0]:.4g}, {s[1]:.4g}) nm "
             f"(area element {float(sa[worst]):.3g} against a mean of {float(sa.mean()):.3g})"
         )
-    terms = build_terms(scene, geometry)
+    terms = build_terms(scene, geometry, boundary)
     for term in terms.values():
         term.to(device=membrane.control_points.device, dtype=dtype)
     obstacles = None

@@ -131,11 +131,12 @@ class StepRecord:
 
 
 def force_scale(problem: QuasistaticProblem) -> float:
-    """The largest external force of the scene in pN (at least 1 pN): F_max, the pull, the pressure."""
+    """The largest external force of the scene in pN (at least 1 pN): F_max, the pull, the tension, the pressure."""
     scale = 1.0
     grid = problem.membrane.grid
     for term in problem.energy.terms.values():
-        for attr, factor in (("f_max", 1.0), ("mu_pull", 2 * grid.L1), ("mu_vol", grid.L1 * grid.L2)):
+        for attr, factor in (("f_max", 1.0), ("mu_pull", 2 * grid.L1), ("sigma", 2 * grid.L1),
+                             ("mu_vol", grid.L1 * grid.L2)):
             if hasattr(term, attr):
                 scale = max(scale, getattr(term, attr) * factor)
     return scale

@@ -21,12 +21,13 @@ from __future__ import annotations
 import collections
 import dataclasses
 
+import numpy as np
 import torch
 from torch import nn
 
 from .. import distance as _distance
-from ..energies import AreaGlobal, AreaLocal, Bending, EnergyInputs, EnergySum
-from ..energies.boundary import RearBoundary
+from ..energies import AreaGlobal, AreaLocal, Bending, EnergyInputs, EnergySum, Tension
+from ..energies.boundary import EdgeHold, RearBoundary
 from ..energies.contact import Push, Tether
 from ..energies.forces import Volume
 from ..energies.regularization import MeshRegularity, TangentialFriction
@@ -37,7 +38,7 @@ from ..obstacles import Obstacles
 from ..optim.preconditioner import HessianApproximation, local_hessian, point_gram
 
 #: terms whose energy is a sum of per-point densities of D (see optim.preconditioner)
-LOCAL_TERMS = (Bending, AreaLocal, TangentialFriction, MeshRegularity, Volume)
+LOCAL_TERMS = (Bending, AreaLocal, Tension, TangentialFriction, MeshRegularity, Volume)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -239,7 +240,8 @@ class QuasistaticProblem(nn.Module):
         """The sparse projected-Hessian approximation at the current shape (see optim.preconditioner).
 
         Besides the local terms it includes the local part of the rear-boundary penalty,
-        2 mu_rear sum_k w_k (phi_k phi_k^T) kron (d d^T), the rank-one Gauss-Newton
+        2 mu_rear sum_k w_k (phi_k phi_k^T) kron (d d^T), the exact Hessian of the edge hold,
+        2 mu_edge sum_k w0_k (phi_k phi_k^T) kron I, the rank-one Gauss-Newton
         part 2 mu_area (dA/dX)(dA/dX)^T of the global area penalty, and the Gauss-Newton
         blocks of the active contacts (2 mu_push, or k for a stretched tether, times
         (phi phi^T) kron (n n^T) at the contact point).
@@ -253,6 +255,12 @@ class QuasistaticProblem(nn.Module):
                 params = line.geometry.params.cpu().double().numpy()
                 weights = 2 * term.mu_rear * line.weights.cpu().double().numpy()
                 extra.append(point_gram(self.membrane.grid, params, weights, term.direction.cpu().double().numpy()))
+            if isinstance(term, EdgeHold):
+                with torch.no_grad():
+                    line = self.membrane.boundary(self.points_per_cell)
+                params = line.geometry.params.cpu().double().numpy()
+                weights = 2 * term.mu_edge * term.ref_weights.cpu().double().numpy()
+                extra += [point_gram(self.membrane.grid, params, weights, axis) for axis in np.eye(3)]
             if isinstance(term, AreaGlobal):
                 x = self.membrane.control_points
                 with torch.enable_grad():

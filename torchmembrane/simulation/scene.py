@@ -37,12 +37,14 @@ marked required; keys without a default are required within their section::
 
     [effects.bending]      mu_bend (pN nm)
     [effects.area]         mu_area (pN/nm^3); the target is the initial area
+    [effects.tension]      sigma (pN/nm), sigma times the area (a lipid reservoir)
     [effects.area_local]   mu_area_local (pN/nm), alpha (0 < alpha < 1), beta (> 1)
     [effects.push]         mu_push (pN/nm)
     [effects.tether]       mu_tether (pN/nm), f_max (pN)
     [effects.pull]         mu_pull (pN/nm)
     [effects.volume]       mu_vol (pN/nm^2)
     [effects.rear]         mu_rear (pN/nm^2), direction = [0, 1, 0] (non-zero)
+    [effects.edges]        mu_edge (pN/nm^2): the free edges held where they start
     [effects.tangential]   mu_tan (pN/nm^3), a solver regularization
     [effects.mesh]         mu_mesh (pN/nm), a solver regularization
     [effects.leading_edge] a table of positive numbers (format only, see check_supported)
@@ -440,6 +442,16 @@ class AreaLocalConfig(_Section):
 
 
 @dataclasses.dataclass(frozen=True)
+class TensionConfig(_Section):
+    """[effects.tension]: sigma int d sigma, a surface tension (sigma in pN/nm)."""
+
+    sigma: float
+
+    def __post_init__(self):
+        _set(self, "sigma", _positive("sigma", self.sigma))
+
+
+@dataclasses.dataclass(frozen=True)
 class PushConfig(_Section):
     """[effects.push]: mu_push sum (d_-)^2 over all obstacles (mu_push in pN/nm)."""
 
@@ -500,6 +512,16 @@ class RearConfig(_Section):
 
 
 @dataclasses.dataclass(frozen=True)
+class EdgesConfig(_Section):
+    """[effects.edges]: the free edges held at their initial positions (mu_edge in pN/nm^2)."""
+
+    mu_edge: float
+
+    def __post_init__(self):
+        _set(self, "mu_edge", _positive("mu_edge", self.mu_edge))
+
+
+@dataclasses.dataclass(frozen=True)
 class TangentialConfig(_Section):
     """[effects.tangential]: tangential friction, a solver regularization (mu_tan in pN/nm^3)."""
 
@@ -525,20 +547,22 @@ class Effects(_Section):
 
     bending: BendingConfig | None = None
     area: AreaConfig | None = None
+    tension: TensionConfig | None = None
     area_local: AreaLocalConfig | None = None
     push: PushConfig | None = None
     tether: TetherConfig | None = None
     pull: PullConfig | None = None
     volume: VolumeConfig | None = None
     rear: RearConfig | None = None
+    edges: EdgesConfig | None = None
     tangential: TangentialConfig | None = None
     mesh: MeshConfig | None = None
     leading_edge: NumberTable | None = None
 
     CONFIGS: ClassVar[dict] = {
-        "bending": BendingConfig, "area": AreaConfig, "area_local": AreaLocalConfig, "push": PushConfig,
-        "tether": TetherConfig, "pull": PullConfig, "volume": VolumeConfig, "rear": RearConfig,
-        "tangential": TangentialConfig, "mesh": MeshConfig, "leading_edge": NumberTable,
+        "bending": BendingConfig, "area": AreaConfig, "tension": TensionConfig, "area_local": AreaLocalConfig,
+        "push": PushConfig, "tether": TetherConfig, "pull": PullConfig, "volume": VolumeConfig, "rear": RearConfig,
+        "edges": EdgesConfig, "tangential": TangentialConfig, "mesh": MeshConfig, "leading_edge": NumberTable,
     }
 
     def __post_init__(self):

@@ -1,16 +1,23 @@
 """Probe the tube case of issue 7: a point pushed into a flat sheet under tension.
 
-    python experiments/tube_probe.py [--n 25] [--speed 5] [--z-end 150] [--mu-tan 1e-3]
+    python experiments/tube_probe.py [--n 33] [--speed 10] [--z-end 250] [--frame]
 
-A 500 x 500 nm sheet (periodic in x, n x n grid, radon7 q = 1, xyz control points with
-tangential friction ``mu_tan``) under a line tension sigma = 0.02 pN/nm pulled at both
-free edges, with a global area term (1e-3) and 16 tethered anchors 40 nm inside the
-edges (F_max 20 pN) that keep it from lifting off.  A free obstacle under the centre
-rises by ``speed`` nm per 1 s step.  A tube of radius R = sqrt(kappa / (2 sigma)) = 45 nm
-should form, held by the force f0 = 2 pi sqrt(2 kappa sigma) = 11.4 pN (kappa = 82 pN nm).
-Every step prints the obstacle's height and force (also over f0), the anchors' summed
-force (push minus tether), the range of sqrt(a)/sqrt(a0) and whether the solve converged.
-It is not a test: with these unknowns the case does not work yet (docs/hard-cases.md).
+A 500 x 500 nm sheet (periodic in x, n x n grid, radon7 q = 1) with bending kappa = 82 pN nm
+and a surface tension sigma = 0.02 pN/nm ([effects.tension]: a lipid reservoir, so the
+tube's area need not come from the edges).  A ring of 24 tethered anchors of radius
+3 R0 = 135 nm around the centre holds the sheet down (Derenyi et al. 2002 hold it by a
+frame); a free obstacle under the centre rises by ``speed`` nm per 1 s step.  The unknowns
+are the normal displacements of the control points with a re-parametrization before every
+step ([solver] coordinates = "normal", reparametrize = true).  A tube of radius
+R0 = sqrt(kappa / (2 sigma)) = 45 nm should form, held by f0 = 2 pi sqrt(2 kappa sigma) = 11.4 pN.
+
+Every step prints the obstacle's height and force (also over f0), the anchors' summed force
+(push minus tether), the range of sqrt(a)/sqrt(a0) and whether the solve converged; at the
+end, the radius of the final shape at depths below the tip (the median distance from the
+axis of the surface samples within 5 nm of each depth).  ``--frame`` instead holds the
+two free edges where they start ([effects.edges], a frame), drops the anchors and takes
+free xyz control points with a mesh regularity of 1e-4 pN/nm as the gauge (no
+re-parametrization).  It is not a test: the tube is not resolved yet (docs/hard-cases.md).
 """
 from __future__ import annotations
 
@@ -18,54 +25,74 @@ import argparse
 import math
 
 import numpy as np
+import torch
 
 from torchmembrane.simulation.build import build
 from torchmembrane.simulation.loop import simulate
 from torchmembrane.simulation.scene import Scene
 
 L, SIGMA, KAPPA = 500.0, 0.02, 82.0  # nm, pN/nm, pN nm
+R0 = math.sqrt(KAPPA / (2 * SIGMA))
+F0 = 2 * math.pi * math.sqrt(2 * KAPPA * SIGMA)
 
 
-def tube_scene(n: int, speed: float, z_end: float, mu_tan: float) -> Scene:
-    anchors = [{"position": [x, y, 0.0], "tethered": True, "f_max": 20.0}
-               for y in (40.0, L - 40.0) for x in np.arange(0.0, L, L / 8) + L / 16]
+def tube_scene(n: int, speed: float, z_end: float, frame: bool = False) -> Scene:
+    """The probe's scene; ``frame``: edges held, no anchors, xyz unknowns with mesh regularity."""
+    angles = np.arange(24) * 2 * math.pi / 24
+    anchors = [{"position": [L / 2 + 3 * R0 * math.cos(a), L / 2 + 3 * R0 * math.sin(a), 0.0], "tethered": True}
+               for a in angles]
     pusher = {"position": [L / 2, L / 2, -2.0], "tethered": False,
               "motion": {"kind": "piecewise_velocity", "times": [0.0], "velocities": [[0.0, 0.0, speed]]}}
-    return Scene.from_dict({
+    data = {
         "name": "tube",
         "membrane": {"n1": n, "n2": n, "x_max": L, "q": 1, "rule": "radon7", "initial": {"shape": "flat", "L2": L}},
-        "effects": {"bending": {"mu_bend": KAPPA}, "area": {"mu_area": 1e-3}, "pull": {"mu_pull": SIGMA},
-                    "push": {"mu_push": 1e3}, "tether": {"mu_tether": 0.5, "f_max": 20.0},
-                    "rear": {"mu_rear": 100.0, "direction": [0.0, 0.0, 1.0]}, "tangential": {"mu_tan": mu_tan}},
+        "effects": {"bending": {"mu_bend": KAPPA}, "tension": {"sigma": SIGMA}, "push": {"mu_push": 1e3},
+                    "tether": {"mu_tether": 0.5, "f_max": 50.0}},
         "obstacles": [pusher] + anchors,
         "time": {"dt": 1.0, "t_end": z_end / speed},
-        "solver": {"grad_tol": 1e-3, "max_outer": 30, "max_iter": 60},
-    })
+        "solver": {"grad_tol": 1e-3, "max_outer": 30, "max_iter": 100, "coordinates": "normal",
+                   "reparametrize": True},
+    }
+    if frame:
+        data["obstacles"] = [pusher]
+        data["effects"].pop("tether")
+        data["effects"].update(edges={"mu_edge": 100.0}, mesh={"mu_mesh": 1e-4})
+        data["solver"].update(coordinates="control_points", reparametrize=False)
+    return Scene.from_dict(data)
+
+
+def radius_profile(points: torch.Tensor, tip: float, depths) -> list[tuple[float, float]]:
+    """(depth, median distance from the axis x = y = L/2) of the surface points (N, 3) within 5 nm of each depth."""
+    r = torch.linalg.vector_norm(points[:, :2] - L / 2, dim=1)
+    return [(d, float(r[(points[:, 2] - (tip - d)).abs() < 5.0].median())) for d in depths]
 
 
 def main(argv=None) -> list[dict]:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--n", type=int, default=25)
-    parser.add_argument("--speed", type=float, default=5.0, help="nm per 1 s step")
-    parser.add_argument("--z-end", type=float, default=150.0, help="nm")
-    parser.add_argument("--mu-tan", type=float, default=1e-3, help="pN/nm^3")
+    parser.add_argument("--n", type=int, default=33)
+    parser.add_argument("--speed", type=float, default=10.0, help="nm per 1 s step")
+    parser.add_argument("--z-end", type=float, default=250.0, help="nm")
+    parser.add_argument("--frame", action="store_true", help="edges held, no anchors, xyz unknowns")
     args = parser.parse_args(argv)
-    scene = tube_scene(args.n, args.speed, args.z_end, args.mu_tan)
+    scene = tube_scene(args.n, args.speed, args.z_end, args.frame)
     run = build(scene)
-    f0 = 2 * math.pi * math.sqrt(2 * KAPPA * SIGMA)
-    print(f"f0 = {f0:.3f} pN, R = {math.sqrt(KAPPA / (2 * SIGMA)):.1f} nm", flush=True)
+    print(f"f0 = {F0:.3f} pN, R0 = {R0:.1f} nm", flush=True)
     lines = []
     for rec in simulate(run.problem, run.motion, t_end=scene.time.t_end, dt=1.0, settings=run.settings,
-                        refine_events=False):
+                        refine_events=False, reparametrizer=run.reparametrizer):
         line = dict(step=rec.step, converged=rec.converged, z=rec.obstacle_positions[0][2],
                     force=rec.obstacle_forces[0], anchors=sum(rec.obstacle_forces[1:]),
                     min_ratio=rec.min_area_ratio, max_ratio=rec.max_area_ratio)
         lines.append(line)
         print(f"step {rec.step:3d} converged {rec.converged!s:5} z {line['z']:6.1f} nm  F {line['force']:.3f} pN "
-              f"(F/f0 {line['force'] / f0:.3f})  anchors {line['anchors']:.2f} pN  sqrt(a/a0) "
+              f"(F/f0 {line['force'] / F0:.3f})  anchors {line['anchors']:.2f} pN  sqrt(a/a0) "
               f"{line['min_ratio']:.3f}..{line['max_ratio']:.3f}", flush=True)
         if not rec.converged:
             break
+    with torch.no_grad():
+        points = run.membrane().points
+    for depth, radius in radius_profile(points, float(points[:, 2].max()), (20, 40, 60, 80, 100, 140, 180)):
+        print(f"{depth:4.0f} nm below the tip: radius {radius:6.1f} nm ({radius / R0:.2f} R0)")
     return lines
 
 

@@ -4,6 +4,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import trimesh
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -81,3 +82,19 @@ def test_drift_probe_with_a_still_obstacle_balances_the_pressure():
         assert line["converged"]
         projected = probe.L * (line["edge_y"][1] - line["edge_y"][0])
         assert abs(line["force"] - 1e-5 * projected) < 5e-3 * line["force"]
+
+
+@pytest.mark.parametrize("frame", [False, True], ids=["anchors", "frame"])
+def test_tube_probe_pushes_a_tent_into_the_sheet(frame):
+    """experiments/tube_probe.py on a 13 x 13 grid for 3 steps (to z = 28 nm): every solve converges and the
+    force grows with the height, staying below f0 (the tube has not formed yet)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("tube_probe", ROOT / "experiments" / "tube_probe.py")
+    probe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(probe)
+    lines = probe.main(["--n", "13", "--z-end", "30"] + (["--frame"] if frame else []))
+    assert [line["step"] for line in lines] == [0, 1, 2, 3]
+    assert all(line["converged"] for line in lines)
+    forces = [line["force"] for line in lines]
+    assert forces[0] == 0.0 and 0.0 < forces[1] < forces[2] < forces[3] < probe.F0

@@ -304,46 +304,76 @@ def test_a_tether_breaks_inside_a_minimization():
     assert max(abs(f) for f in after.obstacle_forces) < 1e-6
 
 
+#: The long-run scene: the minimal scene with its free edges held where they start (a frame)
+#: and an elastic gauge for the parametrization instead of the per-step friction, so that
+#: every obstacle position has one equilibrium and what drifts is the numerics.  With the
+#: friction and free edges the scene itself creeps (docs/hard-cases.md).
+LONG_RUN_EFFECTS = {"tangential": None, "edges": {"mu_edge": 100.0}, "mesh": {"mu_mesh": 1e-3}}
+
+
+def oscillating_obstacle(periods: int, z0: float = 5.0, amplitude: float = 10.0) -> list[dict]:
+    """One free obstacle under the centre at z0 rising by ``amplitude`` nm and back in every 1 s period."""
+    speed = amplitude / 0.5
+    motion = {"kind": "piecewise_velocity", "times": [0.5 * k for k in range(2 * periods)],
+              "velocities": [[0.0, 0.0, speed if k % 2 == 0 else -speed] for k in range(2 * periods)]}
+    return [{"position": [L / 2, L / 2, z0], "tethered": False, "motion": motion}]
+
+
+def period_ends(periods: int):
+    """The long-run scene for ``periods`` 1 s periods in 0.1 s steps: all records, and those at t = 1, 2, ... s."""
+    run = build(minimal_scene(obstacles=oscillating_obstacle(periods), **LONG_RUN_EFFECTS))
+    records = list(simulate(run.problem, run.motion, t_end=float(periods), dt=0.1, settings=SETTINGS,
+                            refine_events=False))
+    return records, [r for r in records if r.step % 10 == 0 and r.step > 0]
+
+
+def assert_no_drift(records, ends) -> str:
+    """Every solve converged, and the period ends (the same obstacle position) agree.
+
+    Bounds: the energy within 1e-3 and the area within 1e-6 of their first value, the
+    obstacle force within 2e-3 (the solve stops at |dE/dX| <= 1e-4 x 1.6 pN per control
+    point, which leaves the contact force uncertain by about 1e-3 pN); the range of
+    sqrt(a)/sqrt(a0) over the whole run (which the bump stretches twice a period) no wider
+    than over the first period, to 1e-3.  Returns a summary line.
+    """
+    assert all(r.converged for r in records), [(r.step, r.reason) for r in records if not r.converged][:3]
+    for rec in ends:
+        assert rec.obstacle_positions[0] == pytest.approx(ends[0].obstacle_positions[0], abs=1e-9)
+    assert min(r.obstacle_forces[0] for r in records) > 0.5  # the obstacle pushes throughout
+    energy = np.array([r.energy for r in ends])
+    area = np.array([r.area for r in ends])
+    force = np.array([r.obstacle_forces[0] for r in ends])
+    first = records[:11]
+    lo, hi = min(r.min_area_ratio for r in records), max(r.max_area_ratio for r in records)
+    summary = (f"energy {energy.min():.7g}..{energy.max():.7g}, area {area.min():.9g}..{area.max():.9g}, "
+               f"force {force.min():.6g}..{force.max():.6g}, sqrt(a)/sqrt(a0) {lo:.4f}..{hi:.4f} "
+               f"(first period {min(r.min_area_ratio for r in first):.4f}..{max(r.max_area_ratio for r in first):.4f})")
+    assert np.ptp(energy) <= 1e-3 * abs(energy[0]), summary
+    assert np.ptp(area) <= 1e-6 * area[0], summary
+    assert np.ptp(force) <= 2e-3 * abs(force[0]), summary
+    assert lo >= min(r.min_area_ratio for r in first) - 1e-3, summary
+    assert hi <= max(r.max_area_ratio for r in first) + 1e-3, summary
+    return summary
+
+
+def test_long_run_scene_comes_back_after_three_periods():
+    """The fast version of the thousand steps: 30 steps, the state at t = 1, 2, 3 s agrees."""
+    records, ends = period_ends(3)
+    assert len(ends) == 3
+    assert_no_drift(records, ends)
+
+
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason=(
-    "known defect (issue 7): over 100 periods the shape energy grew monotonically from 5.894 to 6.702 pN nm "
-    "(+14 %) and min sqrt(a)/sqrt(a0) fell to 0.39, while the area (5e-7) and the obstacle force (1 %) held.  "
-    "The minimal scene's free edges are held only by the per-step friction, so it creeps even with the obstacle "
-    "still (docs/hard-cases.md)"))
 def test_a_thousand_steps_do_not_drift():
-    """The minimal scene with an obstacle oscillating +-10 nm in z (period 1 s) for 1000 steps of 0.1 s.
+    """The minimal scene, edges held, with an obstacle oscillating +-10 nm in z (period 1 s) for 1000 steps of 0.1 s.
 
     Every period ends at the same obstacle position, so a run without drift comes back to
     the same state: the energy, the area and the obstacle force at t = k s agree with the
-    first period's, and the elements stay regular.
+    first period's, and the elements stay as regular as in the first period.
     """
-    times = [0.5 * k for k in range(200)]
-    velocities = [[0.0, 0.0, 20.0 if k % 2 == 0 else -20.0] for k in range(200)]
-    obstacles = [{"position": [200.0, 200.0, -5.0], "tethered": False,
-                  "motion": {"kind": "piecewise_velocity", "times": times, "velocities": velocities}}]
-    run = build(minimal_scene(obstacles=obstacles))
-    records = list(simulate(run.problem, run.motion, t_end=100.0, dt=0.1, settings=SETTINGS, refine_events=False))
-    assert len(records) == 1001
-    assert all(r.converged for r in records), [(r.step, r.reason) for r in records if not r.converged][:3]
-    ends = [r for r in records if r.step % 10 == 0 and r.step > 0]  # t = 1, 2, ..., 100 s: the same position
-
-    def shape_energy(rec):  # the shape's energy; the friction part depends on the last step's motion
-        return sum(v for k, v in rec.parts.items() if k != "friction")
-
-    first = ends[0]
-    energy = np.array([shape_energy(r) for r in ends])
-    area = np.array([r.area for r in ends])
-    force = np.array([r.obstacle_forces[0] for r in ends])
-    for rec in ends:
-        assert rec.obstacle_positions[0] == pytest.approx(first.obstacle_positions[0], abs=1e-9)
-    summary = (f"energy {energy.min():.6g}..{energy.max():.6g}, area {area.min():.8g}..{area.max():.8g}, "
-               f"force {force.min():.5g}..{force.max():.5g}, sqrt(a)/sqrt(a0) "
-               f"{min(r.min_area_ratio for r in records):.3f}..{max(r.max_area_ratio for r in records):.3f}")
-    print(summary)
-    assert np.ptp(energy) <= 1e-2 * abs(energy[0]), summary
-    assert np.ptp(area) <= 1e-5 * area[0], summary
-    assert np.ptp(force) <= 2e-2 * abs(force[0]), summary
-    assert min(r.min_area_ratio for r in records) > 0.3 and max(r.max_area_ratio for r in records) < 3.0, summary
+    records, ends = period_ends(100)
+    assert len(records) == 1001 and len(ends) == 100
+    print(assert_no_drift(records, ends))
 
 
 # ---------------------------------------------------------------------- 6. aspect ratios, smallest grid

@@ -1,6 +1,6 @@
 """Probe the tube case of issue 7: a point pushed into a flat sheet under tension.
 
-    python experiments/tube_probe.py [--n 33] [--speed 10] [--z-end 250] [--frame]
+    python experiments/tube_probe.py [--n 33] [--speed 10] [--z-end 250] [--frame] [--fidelity 1e4]
 
 A 500 x 500 nm sheet (periodic in x, n x n grid, radon7 q = 1) with bending kappa = 82 pN nm
 and a surface tension sigma = 0.02 pN/nm ([effects.tension]: a lipid reservoir, so the
@@ -17,7 +17,8 @@ end, the radius of the final shape at depths below the tip (the median distance 
 axis of the surface samples within 5 nm of each depth).  ``--frame`` instead holds the
 two free edges where they start ([effects.edges], a frame), drops the anchors and takes
 free xyz control points with a mesh regularity of 1e-4 pN/nm as the gauge (no
-re-parametrization).  It is not a test: the tube is not resolved yet (docs/hard-cases.md).
+re-parametrization).  ``--fidelity`` sets the re-parametrizer's weight on keeping the
+shape (simulation.remesh; lower lets it move more material).  It is not a test: the tube is not resolved yet (docs/hard-cases.md).
 """
 from __future__ import annotations
 
@@ -73,9 +74,12 @@ def main(argv=None) -> list[dict]:
     parser.add_argument("--speed", type=float, default=10.0, help="nm per 1 s step")
     parser.add_argument("--z-end", type=float, default=250.0, help="nm")
     parser.add_argument("--frame", action="store_true", help="edges held, no anchors, xyz unknowns")
+    parser.add_argument("--fidelity", type=float, default=None, help="re-parametrizer fidelity (default 1e4)")
     args = parser.parse_args(argv)
     scene = tube_scene(args.n, args.speed, args.z_end, args.frame)
     run = build(scene)
+    if args.fidelity is not None and run.reparametrizer is not None:
+        run.reparametrizer.fidelity = args.fidelity
     print(f"f0 = {F0:.3f} pN, R0 = {R0:.1f} nm", flush=True)
     lines = []
     for rec in simulate(run.problem, run.motion, t_end=scene.time.t_end, dt=1.0, settings=run.settings,

@@ -76,6 +76,11 @@ def main(argv=None) -> list[dict]:
     parser.add_argument("--frame", action="store_true", help="edges held, no anchors, xyz unknowns")
     parser.add_argument("--fidelity", type=float, default=None, help="re-parametrizer fidelity (default 1e4)")
     args = parser.parse_args(argv)
+    for flag, value in (("--speed", args.speed), ("--z-end", args.z_end), ("--fidelity", args.fidelity)):
+        if value is not None and not value > 0:
+            parser.error(f"{flag} must be > 0, got {value}")
+    if args.frame and args.fidelity is not None:
+        parser.error("--fidelity sets the re-parametrizer, which --frame does not use")
     scene = tube_scene(args.n, args.speed, args.z_end, args.frame)
     run = build(scene)
     if args.fidelity is not None and run.reparametrizer is not None:

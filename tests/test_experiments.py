@@ -98,3 +98,20 @@ def test_tube_probe_pushes_a_tent_into_the_sheet(frame):
     assert all(line["converged"] for line in lines)
     forces = [line["force"] for line in lines]
     assert forces[0] == 0.0 and 0.0 < forces[1] < forces[2] < forces[3] < probe.F0
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--speed", "0"], "--speed must be > 0"),
+    (["--z-end", "-5"], "--z-end must be > 0"),
+    (["--fidelity", "-1"], "--fidelity must be > 0"),
+    (["--frame", "--fidelity", "10"], "which --frame does not use"),
+])
+def test_tube_probe_refuses_bad_flags(args, message, capsys):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("tube_probe", ROOT / "experiments" / "tube_probe.py")
+    probe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(probe)
+    with pytest.raises(SystemExit) as exit_info:
+        probe.main(args)
+    assert exit_info.value.code == 2 and message in capsys.readouterr().err

@@ -21,6 +21,7 @@ from torchmembrane.energies import (
 )
 from torchmembrane.geometry.basis import point_basis
 from torchmembrane.obstacles import Obstacles
+from torchmembrane.simulation.problem import QuasistaticProblem
 from torchmembrane.testing import gradcheck_energy, perturbed_membrane
 
 X_MAX = 100.0
@@ -253,6 +254,15 @@ def test_edge_hold_is_zero_at_the_start_and_charges_a_translation():
     assert energy.item() == pytest.approx(2.0 * float(v @ v) * length, rel=1e-12)
 
 
+def test_edge_hold_refuses_a_boundary_sampled_differently():
+    mem = tm.Membrane(5, 5, X_MAX, 80.0, q=2)
+    term = EdgeHold(1.0, mem.boundary(points_per_cell=4))
+    with pytest.raises(ValueError, match="holds 32 boundary points but got 16"):
+        term(EnergyInputs(geometry=None, boundary=mem.boundary(points_per_cell=2)))
+    with pytest.raises(ValueError, match="mu_edge must be > 0"):
+        EdgeHold(0.0, mem.boundary())
+
+
 def test_gradcheck_edge_hold():
     mem = perturbed_membrane(5, 5, amplitude=3.0, seed=6, q=2)
     with torch.no_grad():
@@ -263,8 +273,6 @@ def test_gradcheck_edge_hold():
 
 def test_edge_hold_hessian_block_is_exact():
     """The preconditioner adds 2 mu sum_k w0_k (phi_k phi_k^T) kron I, the exact Hessian (the term is quadratic)."""
-    from torchmembrane.simulation.problem import QuasistaticProblem
-
     mem = perturbed_membrane(4, 4, amplitude=3.0, seed=6, q=2)
     term = EdgeHold(3.0, mem.boundary())
     with_edges = QuasistaticProblem(mem, {"bending": Bending(1.0), "edges": term}).hessian().matrix

@@ -52,8 +52,9 @@ class Tension(nn.Module):
     """E_tension = sigma int d sigma: a constant surface tension (see the module docstring).
 
     Its force is -sigma 2 H n per area (the Laplace pressure) plus the pull sigma a_n per
-    length at the free edges, so the edges have to be held (anchors, a rear penalty, or
-    normal unknowns that cannot move them in the plane).
+    length at the free edges, so the edges have to be held ([effects.edges], or the rear
+    pull with mu_pull = sigma; normal unknowns hold them only to first order, since the
+    edges still move along their tilted normals).
 
     Args:
         sigma: surface tension in pN/nm (cell membranes: about 0.003-0.3 pN/nm).

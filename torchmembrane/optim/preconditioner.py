@@ -93,6 +93,11 @@ def point_gram(grid, params: np.ndarray, weights: np.ndarray, directions: np.nda
     return scipy.sparse.coo_matrix((blocks.reshape(-1), (rows.reshape(-1), cols.reshape(-1))), shape=(n, n)).tocsc()
 
 
+def isotropic_point_gram(grid, params: np.ndarray, weights: np.ndarray) -> scipy.sparse.csc_matrix:
+    """Sparse (3C, 3C) sum_k w_k (phi_k phi_k^T) kron I: the Hessian of sum_k w_k |r(s_k) - r0_k|^2 / 2."""
+    return sum(point_gram(grid, params, weights, axis) for axis in np.eye(3)).tocsc()
+
+
 @dataclasses.dataclass(frozen=True)
 class HessianApproximation:
     """A sparse PSD approximation P (3C, 3C) of the Hessian plus low-rank terms U U^T (U: (3C, r))."""

@@ -44,11 +44,11 @@ class Run:
     reparametrizer: Reparametrizer | None = None
 
 
-def build_terms(scene: Scene, geometry, boundary=None) -> dict:
+def build_terms(scene: Scene, geometry, boundary) -> dict:
     """Energy terms of the effects present in the scene, in a fixed order.
 
     ``geometry`` and ``boundary`` (``membrane()`` and ``membrane.boundary()``) are the initial
-    shape's; the boundary is needed only by [effects.edges].
+    shape's: the area target, the local-area reference, the mesh reference, the held edges.
     """
     eff = scene.effects
     terms = {}
@@ -76,8 +76,6 @@ def build_terms(scene: Scene, geometry, boundary=None) -> dict:
     if eff.rear is not None:
         terms["rear"] = energies.RearBoundary(eff.rear.mu_rear, eff.rear.direction)
     if eff.edges is not None:
-        if boundary is None:
-            raise ValueError("[effects.edges] needs the initial shape's boundary samples")
         terms["edges"] = energies.EdgeHold(eff.edges.mu_edge, boundary)
     if eff.tangential is not None:
         terms["friction"] = TangentialFriction(eff.tangential.mu_tan)

@@ -21,7 +21,6 @@ from __future__ import annotations
 import collections
 import dataclasses
 
-import numpy as np
 import torch
 from torch import nn
 
@@ -35,7 +34,7 @@ from ..geometry.basis import point_basis
 from ..geometry.surface import Geometry
 from ..membrane import Membrane
 from ..obstacles import Obstacles
-from ..optim.preconditioner import HessianApproximation, local_hessian, point_gram
+from ..optim.preconditioner import HessianApproximation, isotropic_point_gram, local_hessian, point_gram
 
 #: terms whose energy is a sum of per-point densities of D (see optim.preconditioner)
 LOCAL_TERMS = (Bending, AreaLocal, Tension, TangentialFriction, MeshRegularity, Volume)
@@ -260,7 +259,7 @@ class QuasistaticProblem(nn.Module):
                     line = self.membrane.boundary(self.points_per_cell)
                 params = line.geometry.params.cpu().double().numpy()
                 weights = 2 * term.mu_edge * term.ref_weights.cpu().double().numpy()
-                extra += [point_gram(self.membrane.grid, params, weights, axis) for axis in np.eye(3)]
+                extra.append(isotropic_point_gram(self.membrane.grid, params, weights))
             if isinstance(term, AreaGlobal):
                 x = self.membrane.control_points
                 with torch.enable_grad():

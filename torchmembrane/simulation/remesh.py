@@ -34,11 +34,12 @@ import torch
 from torch import nn
 
 from ..energies.base import integrate
+from ..energies.boundary import edge_hold_penalty
 from ..energies.regularization import MeshRegularity
 from ..geometry.surface import Geometry
 from ..membrane import Membrane
 from ..optim import PreconditionedLBFGS
-from ..optim.preconditioner import local_hessian_preconditioner, point_gram
+from ..optim.preconditioner import isotropic_point_gram, local_hessian_preconditioner
 
 
 def surface_offset(points: torch.Tensor, old: Geometry) -> torch.Tensor:
@@ -105,7 +106,7 @@ class Reparametrizer(nn.Module):
         def objective() -> torch.Tensor:
             geo = membrane(second_order=False)
             line = membrane.boundary(self.points_per_cell).geometry
-            boundary = 0.5 * w_line * integrate(((line.points - old_line.points) ** 2).sum(-1), old_line.weights)
+            boundary = edge_hold_penalty(line.points, old_line.points, old_line.weights, 0.5 * w_line)
             return self.regularity(geo) + shape_term(geo) + boundary
 
         def closure():
@@ -120,9 +121,9 @@ class Reparametrizer(nn.Module):
 
         params = old_line.params.cpu().double().numpy()
         weights = w_line * old_line.weights.cpu().double().numpy()
-        grams = [point_gram(grid, params, weights, np.eye(3)[k]) for k in range(3)]
+        gram = isotropic_point_gram(grid, params, weights)
         optimizer = PreconditionedLBFGS([membrane.control_points], max_iter=self.max_iter, grad_tol=1e-6)
-        optimizer.set_preconditioner(local_hessian_preconditioner(membrane, local_energy, extra=grams))
+        optimizer.set_preconditioner(local_hessian_preconditioner(membrane, local_energy, extra=[gram]))
         result = optimizer.step(closure)
         with torch.no_grad():
             new = membrane(second_order=False)

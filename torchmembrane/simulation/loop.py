@@ -195,7 +195,8 @@ def solve(problem: QuasistaticProblem, optimizer: PreconditionedLBFGS, settings:
         out.evaluations += res.evaluations
         out.line_search_steps += res.line_search_steps
     out.converged = False
-    out.reason = f"no convergence in {settings.max_outer} outer iterations (|g| = {out.grad_norm:.2e} > {tol:.2e} pN)"
+    out.reason = (f"no convergence in {settings.max_outer} outer iterations (|g| = {out.grad_norm:.2e} pN against "
+                  f"{tol:.2e}, contacts moved {moved:.1e} nm against {settings.contact_tol:.1e})")
     return out
 
 

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from torchmembrane.energies import AreaGlobal, Bending, EnergyInputs
-from torchmembrane.energies.regularization import MeshRegularity, symmetric_dirichlet_density
+from torchmembrane.energies.regularization import MeshRegularity, area_shear_density, symmetric_dirichlet_density
 from torchmembrane.geometry.surface import geometry_from_derivatives
 from torchmembrane.membrane import Membrane
 from torchmembrane.optim.preconditioner import local_hessian
@@ -51,7 +51,7 @@ def test_normal_coordinates_move_control_points_along_the_normals():
 def test_normal_coordinates_gradient_is_the_directional_derivative():
     """w.grad from the chain rule equals central differences of E(X_base + w nu)."""
     m = small_membrane()
-    terms = {"bending": Bending(82.0), "area": AreaGlobal(1e-3, float(m().area) * 1.01)}
+    terms = {"bending": Bending(82.0), "area": AreaGlobal(1e-3, float(m().area.detach()) * 1.01)}
 
     def energy():
         return sum(t(EnergyInputs(geometry=m())) for t in terms.values())
@@ -103,6 +103,38 @@ def test_symmetric_dirichlet_density_by_hand():
     # a collapsing metric makes it blow up like 1/det
     thin = torch.tensor([[[1.0, 0.0], [0.0, 1e-8]]], dtype=torch.float64)
     assert float(symmetric_dirichlet_density(thin, torch.eye(2, dtype=torch.float64)[None])) > 1e7
+
+
+def test_area_shear_density_by_hand():
+    """g0^-1 g = diag(l1, l2): (ln sqrt(l1 l2) - m)^2 + shear ((l1 + l2)/sqrt(l1 l2) - 2)."""
+    g0 = torch.tensor([[[2.0, 0.5], [0.5, 1.0]]], dtype=torch.float64)
+    for c in (0.5, 1.5, 3.0):  # g = c g0 (J = c): only the area term, zero at m = ln c
+        assert float(area_shear_density(c * g0, g0, math.log(c), 0.3)) == pytest.approx(0.0, abs=1e-13)
+        assert float(area_shear_density(c * g0, g0, 0.0, 0.3)) == pytest.approx(math.log(c) ** 2, rel=1e-12)
+    eye = torch.eye(2, dtype=torch.float64)[None]
+    for l1, l2, m, shear in ((4.0, 1.0, 0.0, 0.01), (9.0, 0.25, 0.2, 0.5), (0.3, 0.3, -0.1, 2.0)):
+        g = torch.tensor([[[l1, 0.0], [0.0, l2]]], dtype=torch.float64)
+        j = math.sqrt(l1 * l2)
+        expected = (math.log(j) - m) ** 2 + shear * ((l1 + l2) / j - 2)
+        assert float(area_shear_density(g, eye, m, shear)) == pytest.approx(expected, rel=1e-12)
+    # a rotation of the reference frame changes nothing (the density sees g0^-1 g only)
+    rot = torch.tensor([[math.cos(0.7), -math.sin(0.7)], [math.sin(0.7), math.cos(0.7)]], dtype=torch.float64)
+    g = torch.tensor([[4.0, 0.3], [0.3, 1.0]], dtype=torch.float64)
+    gr = (rot @ g @ rot.T)[None]
+    assert float(area_shear_density(gr, (rot @ g0[0] @ rot.T)[None], 0.1, 0.2)) == pytest.approx(
+        float(area_shear_density(g[None], g0, 0.1, 0.2)), rel=1e-12)
+    thin = torch.tensor([[[1.0, 0.0], [0.0, 1e-12]]], dtype=torch.float64)  # collapsing: grows without bound
+    assert float(area_shear_density(thin, eye, 0.0, 0.01)) > 100.0
+
+
+def test_area_shear_density_gradcheck():
+    g0 = torch.tensor([[[2.0, 0.5], [0.5, 1.0]], [[1.0, 0.0], [0.0, 1.0]]], dtype=torch.float64)
+    a = torch.tensor([[[1.3, 0.2], [0.1, 0.8]], [[2.0, -0.4], [0.3, 0.5]]], dtype=torch.float64, requires_grad=True)
+
+    def density(a):
+        return area_shear_density(a @ a.transpose(-1, -2) + 0.1 * torch.eye(2, dtype=torch.float64), g0, 0.15, 0.3)
+
+    assert torch.autograd.gradcheck(density, (a,))
 
 
 def test_mesh_regularity_of_a_sheet_stretched_in_y():
@@ -179,6 +211,52 @@ def test_reparametrizer_regularizes_and_keeps_the_shape():
     assert float((line_after - line_before).abs().max()) < 0.05  # nm: the boundary line is held
 
 
+def test_area_target_spreads_the_area_and_keeps_the_shape():
+    """Area bunched in the middle of a cylinder patch: three steps of the area target even it out, on the cylinder."""
+    cyl = CylinderPatch(L1=L, radius=200.0, L2=400.0)
+    with torch.no_grad():
+        ref = Membrane.fit(cyl.fn, 9, 13, L, cyl.L2, q=2)(second_order=False)
+
+    def bunched(s1, s2):
+        return cyl.fn(s1, s2 + 60.0 * torch.sin(2 * math.pi * s2 / cyl.L2) * (s2 / cyl.L2))
+
+    def spread(m):
+        with torch.no_grad():
+            geo = m(second_order=False)
+            j = geo.area_element / ref.area_element  # sqrt(a)/sqrt(a0)
+            return float(j.max() / j.min()), geo
+
+    m = Membrane.fit(bunched, 9, 13, L, cyl.L2, q=2)
+    before, _ = spread(m)
+    with torch.no_grad():
+        rp = Reparametrizer(ref, max_iter=30, target="area")
+    for _ in range(3):
+        rp.step(m)
+    after, geo = spread(m)
+    radial = torch.linalg.vector_norm(geo.points[:, 1:], dim=-1)
+    assert before > 4.0 and after < 1.1
+    assert float((radial - cyl.radius).abs().max()) < 0.2  # nm: still on the cylinder (fit error about 0.05)
+
+
+def test_uniform_growth_costs_only_its_shear_under_the_area_target():
+    """A flat sheet stretched by c in y (J = A/A0 = c everywhere): the area term is 0, the shear c + 1/c - 2.
+
+    Integrated over d sigma_0 = L^2: shear (c + 1/c - 2) L^2 with the default mean ln(A/A0),
+    and (ln c)^2 L^2 more against the start's mean ln 1 = 0.
+    """
+    ref = Membrane(9, 9, L, L, q=2)
+    with torch.no_grad():
+        rp = Reparametrizer(ref(), target="area", shear=0.3)
+        for c in (0.7, 1.4):
+            x = ref.control_points.detach().clone()
+            x[..., 1] *= c  # linear precision: the surface is exactly (s1, c s2, 0)
+            grown = Membrane(9, 9, L, L, q=2, control_points=x)()
+            shear = 0.3 * (c + 1 / c - 2) * L * L
+            assert float(rp.regularity(grown)) == pytest.approx(shear, rel=1e-10)
+            assert float(rp.regularity(grown, log_mean=0.0)) == pytest.approx(shear + math.log(c) ** 2 * L * L,
+                                                                                rel=1e-10)
+
+
 def test_reparametrizer_rejects_bad_settings():
     with torch.no_grad():
         geo = Membrane(9, 9, L, L, q=2)()
@@ -186,6 +264,10 @@ def test_reparametrizer_rejects_bad_settings():
         Reparametrizer(geo, fidelity=-1.0)
     with pytest.raises(ValueError, match="max_iter"):
         Reparametrizer(geo, max_iter=0)
+    with pytest.raises(ValueError, match="target"):
+        Reparametrizer(geo, target="volume")
+    with pytest.raises(ValueError, match="shear"):
+        Reparametrizer(geo, target="area", shear=0.0)
 
 
 # ---------------------------------------------------------------------- analysis

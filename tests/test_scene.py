@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from torchmembrane.simulation.build import build
 from torchmembrane.simulation.scene import (
     BendingConfig,
     Motion,
@@ -157,7 +158,8 @@ def test_dict_round_trip():
         ],
         "time": {"t_end": 1.0, "dt": 0.05, "refine_events": False},
         "solver": {"max_iter": 50, "grad_tol": 1e-5, "energy_tol": 0.0, "history": 5, "max_outer": 3,
-                   "fixed_point_tol": 1e-2, "coordinates": "normal", "reparametrize": True},
+                   "fixed_point_tol": 1e-2, "coordinates": "normal", "reparametrize": True,
+                   "reparametrize_target": "area", "reparametrize_iter": 50, "reparametrize_fidelity": 1e3},
         "output": {"checkpoint_every": 1, "mesh_every": 2, "tensorboard": False, "figures": False},
         "filaments": {"polymerization": {"k_max": 50.0}, "capping": {"p_cap": 0.1}},
     }
@@ -404,6 +406,27 @@ def test_dict_errors_name_the_field_without_a_file():
     data["obstacles"] = {"position": [0.0, 0.0, 0.0]}
     with pytest.raises(SceneError, match=r"^obstacles: must be a list of tables"):
         Scene.from_dict(data)
+
+
+@pytest.mark.parametrize("key, value, message", [
+    ("reparametrize_target", "volume", "must be one of 'metric', 'area', got 'volume'"),
+    ("reparametrize_iter", 0, "must be >= 1, got 0"),
+    ("reparametrize_fidelity", -1.0, "must be > 0, got -1"),
+])
+def test_bad_reparametrize_settings_are_named(key, value, message):
+    data = load_scene(SCENES / "minimal.toml").to_dict()
+    data["solver"][key] = value
+    with pytest.raises(SceneError) as info:
+        Scene.from_dict(data)
+    assert str(info.value) == f"solver.{key}: {message}"
+
+
+def test_reparametrize_settings_reach_the_reparametrizer():
+    data = load_scene(SCENES / "minimal.toml").to_dict()
+    data["solver"].update(coordinates="normal", reparametrize=True, reparametrize_target="area",
+                          reparametrize_iter=7, reparametrize_fidelity=250.0)
+    rp = build(Scene.from_dict(data)).reparametrizer
+    assert (rp.target, rp.max_iter, rp.fidelity) == ("area", 7, 250.0)
 
 
 def test_unimplemented_sections_parse_but_are_not_supported(tmp_path):

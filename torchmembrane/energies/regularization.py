@@ -80,6 +80,23 @@ def symmetric_dirichlet_density(g: torch.Tensor, g0: torch.Tensor) -> torch.Tens
             + torch.linalg.solve(g, g0).diagonal(dim1=-2, dim2=-1).sum(-1) - 4.0)
 
 
+def area_shear_density(g: torch.Tensor, g0: torch.Tensor, log_mean: float | torch.Tensor,
+                       shear: float) -> torch.Tensor:
+    """(ln J - ln J_mean)^2 + shear (tr(g0^-1 g) / J - 2) (N,) >= 0, with J = sqrt(det g / det g0).
+
+    J is the local area ratio sqrt(a)/sqrt(a0) and ``log_mean`` is ln J_mean, usually
+    ln(A/A0) of the whole shape.  With l1, l2 the eigenvalues of g0^-1 g, the second term
+    is (l1 + l2)/sqrt(l1 l2) - 2, the conformal distortion (zero iff the map is a
+    similarity).  Both terms vanish for a map that scales every element by the same
+    J_mean, so the density does not resist the uniform growth of a membrane that draws
+    area from a reservoir; the first spreads area evenly, the second (small) fixes the
+    shear it leaves free.  Both grow without bound as det g -> 0.
+    """
+    log_j = 0.5 * (torch.logdet(g) - torch.logdet(g0))
+    trace = torch.linalg.solve(g0, g).diagonal(dim1=-2, dim2=-1).sum(-1)
+    return (log_j - log_mean) ** 2 + shear * (trace * torch.exp(-log_j) - 2.0)
+
+
 class MeshRegularity(nn.Module):
     """E_mesh = mu_mesh/2 int [tr(g0^-1 g) + tr(g^-1 g0) - 4] d sigma_0: keeps the parametrization regular.
 

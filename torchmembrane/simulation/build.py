@@ -121,5 +121,8 @@ def build(scene: Scene, device: torch.device | str | None = None) -> Run:
     settings = SolverSettings(grad_tol=s.grad_tol, contact_tol=s.fixed_point_tol, max_outer=s.max_outer,
                               max_inner=s.max_iter, history=s.history, coordinates=s.coordinates)
     generator = torch.Generator(device=membrane.control_points.device).manual_seed(scene.seed)
-    reparametrizer = Reparametrizer(geometry) if s.reparametrize else None
+    reparametrizer = None
+    if s.reparametrize:
+        reparametrizer = Reparametrizer(geometry, fidelity=s.reparametrize_fidelity, max_iter=s.reparametrize_iter,
+                                        target=s.reparametrize_target)
     return Run(scene, membrane, problem, motion, settings, generator, reparametrizer)

@@ -24,6 +24,16 @@ regularity scale.  The next quasistatic solve corrects what remains; the boundar
 line is held so that the membrane's extent and area do not change.  The minimization is the preconditioned L-BFGS with the exact
 projected Hessian blocks of the two local terms, run for a few iterations only: it
 only has to keep up with the slow drift of the parametrization.
+
+``target="area"`` replaces the regularity density by :func:`area_shear_density`,
+
+    (ln J - ln(A/A0))^2 + shear (tr(g0^-1 g)/J - 2),   J = sqrt(a)/sqrt(a0),
+
+which spreads the area evenly instead of keeping every element's shape: a tube pulled
+out of a sheet needs material to flow up it, and an element that follows the flow is
+sheared (squeezed round the tube, stretched along it), which the metric target resists
+so much that it leaves the tip to a few elements stretched 20-40 fold
+(docs/hard-cases.md).  A uniformly grown membrane costs nothing under it.
 """
 from __future__ import annotations
 
@@ -35,7 +45,7 @@ from torch import nn
 
 from ..energies.base import integrate
 from ..energies.boundary import edge_hold_penalty
-from ..energies.regularization import MeshRegularity
+from ..energies.regularization import MeshRegularity, area_shear_density
 from ..geometry.surface import Geometry
 from ..membrane import Membrane
 from ..optim import PreconditionedLBFGS
@@ -73,22 +83,42 @@ class Reparametrizer(nn.Module):
         fidelity: weight of the shape and boundary terms relative to the regularity (dimensionless).
         max_iter: L-BFGS iterations per step.
         points_per_cell: samples of the boundary line per cell.
+        target: "metric" (the symmetric Dirichlet density towards g0) or "area"
+            (:func:`area_shear_density`: even area, little shear).
+        shear: the weight of the conformal distortion for ``target="area"`` (> 0).
     """
 
-    def __init__(self, reference: Geometry, fidelity: float = 1e4, max_iter: int = 10, points_per_cell: int = 4):
+    def __init__(self, reference: Geometry, fidelity: float = 1e4, max_iter: int = 10, points_per_cell: int = 4,
+                 target: str = "metric", shear: float = 1e-2):
         super().__init__()
         if not (fidelity > 0 and np.isfinite(fidelity)):
             raise ValueError(f"fidelity must be a positive finite number, got {fidelity!r}")
         if not isinstance(max_iter, int) or max_iter < 1:
             raise ValueError(f"max_iter must be an integer >= 1, got {max_iter!r}")
+        if target not in ("metric", "area"):
+            raise ValueError(f"target must be 'metric' or 'area', got {target!r}")
+        if not (shear > 0 and np.isfinite(shear)):
+            raise ValueError(f"shear must be a positive finite number, got {shear!r}")
         self.fidelity = float(fidelity)
         self.max_iter = max_iter
         self.points_per_cell = points_per_cell
+        self.target = target
+        self.shear = float(shear)
         self.mesh = MeshRegularity(2.0, reference)  # mu_mesh / 2 = 1: the integral itself
 
-    def regularity(self, geometry: Geometry) -> torch.Tensor:
-        """int [tr(g0^-1 g) + tr(g^-1 g0) - 4] d sigma_0 (nm^2): zero for the initial parametrization."""
-        return self.mesh(geometry)
+    def regularity(self, geometry: Geometry, log_mean: float | None = None) -> torch.Tensor:
+        """The regularity integral (nm^2) over d sigma_0: zero for the initial parametrization.
+
+        ``target="metric"``: int [tr(g0^-1 g) + tr(g^-1 g0) - 4] d sigma_0.  ``target="area"``:
+        int area_shear_density d sigma_0 with ln J_mean = ``log_mean``, by default ln(A/A0) of
+        ``geometry`` (held fixed, not differentiated).
+        """
+        if self.target == "metric":
+            return self.mesh(geometry)
+        if log_mean is None:
+            log_mean = float(torch.log(geometry.weights.detach().sum() / self.mesh.ref_weights.sum()))
+        density = area_shear_density(geometry.metric, self.mesh.ref_metric, log_mean, self.shear)
+        return integrate(density, self.mesh.ref_weights)
 
     def step(self, membrane: Membrane) -> ReparametrizeResult:
         """Move ``membrane``'s control points in place (see the module docstring)."""
@@ -98,7 +128,8 @@ class Reparametrizer(nn.Module):
         with torch.no_grad():
             old = membrane()
             old_line = membrane.boundary(self.points_per_cell).geometry
-            start = float(self.regularity(old))
+            log_mean = float(torch.log(old.weights.sum() / self.mesh.ref_weights.sum()))
+            start = float(self.regularity(old, log_mean))
 
         def shape_term(geo: Geometry) -> torch.Tensor:
             return 0.5 * w_shape * integrate(surface_offset(geo.points, old) ** 2, old.weights)
@@ -107,7 +138,7 @@ class Reparametrizer(nn.Module):
             geo = membrane(second_order=False)
             line = membrane.boundary(self.points_per_cell).geometry
             boundary = edge_hold_penalty(line.points, old_line.points, old_line.weights, 0.5 * w_line)
-            return self.regularity(geo) + shape_term(geo) + boundary
+            return self.regularity(geo, log_mean) + shape_term(geo) + boundary
 
         def closure():
             membrane.zero_grad(set_to_none=True)
@@ -117,7 +148,7 @@ class Reparametrizer(nn.Module):
 
         def local_energy(derivs):
             geo = membrane.geometry_from_periodic(derivs)
-            return self.regularity(geo) + shape_term(geo)
+            return self.regularity(geo, log_mean) + shape_term(geo)
 
         params = old_line.params.cpu().double().numpy()
         weights = w_line * old_line.weights.cpu().double().numpy()
@@ -128,5 +159,5 @@ class Reparametrizer(nn.Module):
         with torch.no_grad():
             new = membrane(second_order=False)
             moved = float(surface_offset(new.points, old).abs().max())
-            end = float(self.regularity(new))
+            end = float(self.regularity(new, log_mean))
         return ReparametrizeResult(result.iterations, start, end, moved)

@@ -62,7 +62,9 @@ marked required; keys without a default are required within their section::
 
     [solver]  max_iter = 200, grad_tol = 1e-6 (relative), energy_tol = 1e-10 (relative),
               history = 10, max_outer = 10, fixed_point_tol = 1e-3 (nm),
-              coordinates = "control_points" (or "normal"), reparametrize = false
+              coordinates = "control_points" (or "normal"), reparametrize = false,
+              reparametrize_target = "metric" (or "area"), reparametrize_iter = 10,
+              reparametrize_fidelity = 1e4
     [output]  checkpoint_every = 5, mesh_every = 5 (steps), tensorboard = true, figures = true
 
     [filaments.polymerization] / .branching / .capping / .untethering
@@ -759,6 +761,10 @@ class SolverConfig(_Section):
             or "normal" (normal displacements of the control points, simulation.coordinates).
         reparametrize: move the parametrization towards the initial one (shape kept)
             before every time step (simulation.remesh).
+        reparametrize_target: what the re-parametrization keeps regular: "metric" (each
+            element's shape, the default) or "area" (even area, for a tube pulled from a sheet).
+        reparametrize_iter: its L-BFGS iterations per time step (>= 1).
+        reparametrize_fidelity: its weight on keeping the shape (> 0).
     """
 
     max_iter: int = 200
@@ -769,9 +775,16 @@ class SolverConfig(_Section):
     fixed_point_tol: float = 1e-3
     coordinates: str = "control_points"
     reparametrize: bool = False
+    reparametrize_target: str = "metric"
+    reparametrize_iter: int = 10
+    reparametrize_fidelity: float = 1e4
 
     def __post_init__(self):
         _set(self, "reparametrize", _boolean("reparametrize", self.reparametrize))
+        _set(self, "reparametrize_target", _choice("reparametrize_target", self.reparametrize_target,
+                                                   ("metric", "area")))
+        _set(self, "reparametrize_iter", _integer("reparametrize_iter", self.reparametrize_iter, low=1))
+        _set(self, "reparametrize_fidelity", _positive("reparametrize_fidelity", self.reparametrize_fidelity))
         _set(self, "coordinates", _choice("coordinates", self.coordinates, ("normal", "control_points")))
         _set(self, "max_iter", _integer("max_iter", self.max_iter, low=1))
         _set(self, "grad_tol", _positive("grad_tol", self.grad_tol))

@@ -1,23 +1,13 @@
 """experiments/accuracy_vs_time.py --quick: the CSV, the orders it shows, the figure, the recommendation."""
 import csv
-import importlib.util
 import math
-import sys
-from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-
 
 @pytest.fixture(scope="module")
-def study():
-    spec = importlib.util.spec_from_file_location("accuracy_vs_time", ROOT / "experiments" / "accuracy_vs_time.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses resolve annotations through sys.modules
-    spec.loader.exec_module(module)
-    yield module
-    sys.modules.pop(spec.name, None)
+def study(load_script):
+    return load_script("experiments/accuracy_vs_time.py")
 
 
 @pytest.fixture(scope="module")

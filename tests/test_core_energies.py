@@ -1,6 +1,4 @@
 """Bending and area terms: gradients, exact values, invariances, composition, bad input."""
-import math
-
 import pytest
 import torch
 

@@ -167,7 +167,7 @@ def test_tension_switched_on_is_built_after_the_area_term():
     problem = build(Scene.from_dict(data)).problem
     assert list(problem.energy.terms) == ["bending", "area", "tension", "push", "volume", "rear", "friction"]
     total, parts = exercise(problem)
-    assert parts["tension"].item() == pytest.approx(0.02 * float(problem.membrane().area), rel=1e-12)
+    assert parts["tension"].item() == pytest.approx(0.02 * float(problem.membrane().area.detach()), rel=1e-12)
     assert_sum_of_parts(problem, total, parts)
 
 

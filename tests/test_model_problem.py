@@ -7,29 +7,25 @@ a shape like the initial one after the rupture; the same events in float32.
 """
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
 
 pytestmark = pytest.mark.slow
 
 
-def _experiment():
-    spec = importlib.util.spec_from_file_location("tethered_obstacles", ROOT / "experiments" / "tethered_obstacles.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+@pytest.fixture(scope="session")
+def experiment(load_script):
+    return load_script("experiments/tethered_obstacles.py")
 
 
 @pytest.fixture(scope="module")
-def float64_run(tmp_path_factory):
+def float64_run(tmp_path_factory, experiment):
     out = tmp_path_factory.mktemp("fig6")
-    summary = _experiment().main(["--out", str(out), "--no-progress"])
+    summary = experiment.main(["--out", str(out), "--no-progress"])
     return out, summary
 
 
@@ -70,7 +66,7 @@ def test_hysteresis(float64_run):
     assert (out / "figures" / "hysteresis.png").stat().st_size > 10_000
 
 
-def test_float32_reaches_the_same_events(float64_run, tmp_path):
+def test_float32_reaches_the_same_events(float64_run, tmp_path, experiment):
     """float32 to rupture: the same events, the same bulge, the rupture within a stated 0.2 s.
 
     float32 rounds positions of ~600 nm to ~4e-5 nm, which the push penalty (2 mu_push =
@@ -80,8 +76,8 @@ def test_float32_reaches_the_same_events(float64_run, tmp_path):
     (measured: 2.525 s against 2.565 s; 2.425 s before the inner solve stopped at half the tolerance).
     """
     out64, summary64 = float64_run
-    summary32 = _experiment().main(["--out", str(tmp_path / "f32"), "--dtype", "float32", "--t-end", "2.8",
-                                    "--grad-tol", "1e-1", "--no-progress"])
+    summary32 = experiment.main(["--out", str(tmp_path / "f32"), "--dtype", "float32", "--t-end", "2.8",
+                                "--grad-tol", "1e-1", "--no-progress"])
     assert [r["obstacle"] for r in summary32["ruptures"]] == [0]  # the central tether only, the pins hold
     assert abs(summary32["rupture_time"] - summary64["rupture_time"]) <= 0.2
     assert abs(summary32["tip_displacement_1s"] - summary64["tip_displacement_1s"]) < 1.0

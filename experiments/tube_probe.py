@@ -1,15 +1,19 @@
-"""Probe the tube case of issue 7: a point pushed into a flat sheet under tension.
+"""The tube case of issue 7: a point pushed into a flat sheet under tension pulls a tube.
 
-    python experiments/tube_probe.py [--n 33] [--speed 10] [--z-end 250] [--frame] [--fidelity 1e4]
+    python experiments/tube_probe.py [--n 25] [--speed 10] [--z-end 400] [--target area] [--fidelity 1e3]
+                                     [--frame]
 
 A 500 x 500 nm sheet (periodic in x, n x n grid, radon7 q = 1) with bending kappa = 82 pN nm
 and a surface tension sigma = 0.02 pN/nm ([effects.tension]: a lipid reservoir, so the
 tube's area need not come from the edges).  A ring of 24 tethered anchors of radius
-3 R0 = 135 nm around the centre holds the sheet down (Derenyi et al. 2002 hold it by a
+3 R0 = 136 nm around the centre holds the sheet down (Derenyi et al. 2002 hold it by a
 frame); a free obstacle under the centre rises by ``speed`` nm per 1 s step.  The unknowns
 are the normal displacements of the control points with a re-parametrization before every
-step ([solver] coordinates = "normal", reparametrize = true).  A tube of radius
-R0 = sqrt(kappa / (2 sigma)) = 45 nm should form, held by f0 = 2 pi sqrt(2 kappa sigma) = 11.4 pN.
+step ([solver] coordinates = "normal", reparametrize = true) that spreads the area evenly
+(``--target area``, 50 iterations, fidelity 1e3; ``--target metric`` is the shipped
+default of the model problem, which leaves the tip to a few elements stretched 20-40 fold).
+A tube of radius R0 = sqrt(kappa / (2 sigma)) = 45.3 nm should form, held by
+f0 = 2 pi sqrt(2 kappa sigma) = 11.38 pN.
 
 Every step prints the obstacle's height and force (also over f0), the anchors' summed force
 (push minus tether), the range of sqrt(a)/sqrt(a0) and whether the solve converged; at the
@@ -17,8 +21,8 @@ end, the radius of the final shape at depths below the tip (the median distance 
 axis of the surface samples within 5 nm of each depth).  ``--frame`` instead holds the
 two free edges where they start ([effects.edges], a frame), drops the anchors and takes
 free xyz control points with a mesh regularity of 1e-4 pN/nm as the gauge (no
-re-parametrization).  ``--fidelity`` sets the re-parametrizer's weight on keeping the
-shape (simulation.remesh; lower lets it move more material).  It is not a test: the tube is not resolved yet (docs/hard-cases.md).
+re-parametrization; its solves stall at z = 118 nm, docs/hard-cases.md).  tests/test_hard_cases.py
+runs the default as the tube case.
 """
 from __future__ import annotations
 
@@ -37,7 +41,11 @@ R0 = math.sqrt(KAPPA / (2 * SIGMA))
 F0 = 2 * math.pi * math.sqrt(2 * KAPPA * SIGMA)
 
 
-def tube_scene(n: int, speed: float, z_end: float, frame: bool = False) -> Scene:
+DEPTHS = (20, 40, 60, 80, 100, 140, 180, 220, 260, 300)  # nm below the tip for the radius profile
+
+
+def tube_scene(n: int, speed: float, z_end: float, frame: bool = False, target: str = "area",
+               fidelity: float = 1e3) -> Scene:
     """The probe's scene; ``frame``: edges held, no anchors, xyz unknowns with mesh regularity."""
     angles = np.arange(24) * 2 * math.pi / 24
     anchors = [{"position": [L / 2 + 3 * R0 * math.cos(a), L / 2 + 3 * R0 * math.sin(a), 0.0], "tethered": True}
@@ -52,13 +60,16 @@ def tube_scene(n: int, speed: float, z_end: float, frame: bool = False) -> Scene
         "obstacles": [pusher] + anchors,
         "time": {"dt": 1.0, "t_end": z_end / speed},
         "solver": {"grad_tol": 1e-3, "max_outer": 30, "max_iter": 100, "coordinates": "normal",
-                   "reparametrize": True},
+                   "reparametrize": True, "reparametrize_target": target, "reparametrize_iter": 50,
+                   "reparametrize_fidelity": fidelity},
     }
     if frame:
         data["obstacles"] = [pusher]
         data["effects"].pop("tether")
         data["effects"].update(edges={"mu_edge": 100.0}, mesh={"mu_mesh": 1e-4})
         data["solver"].update(coordinates="control_points", reparametrize=False)
+        for key in ("reparametrize_target", "reparametrize_iter", "reparametrize_fidelity"):
+            data["solver"].pop(key)
     return Scene.from_dict(data)
 
 
@@ -68,40 +79,53 @@ def radius_profile(points: torch.Tensor, tip: float, depths) -> list[tuple[float
     return [(d, float(r[(points[:, 2] - (tip - d)).abs() < 5.0].median())) for d in depths]
 
 
-def main(argv=None) -> list[dict]:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--n", type=int, default=33)
-    parser.add_argument("--speed", type=float, default=10.0, help="nm per 1 s step")
-    parser.add_argument("--z-end", type=float, default=250.0, help="nm")
-    parser.add_argument("--frame", action="store_true", help="edges held, no anchors, xyz unknowns")
-    parser.add_argument("--fidelity", type=float, default=None, help="re-parametrizer fidelity (default 1e4)")
-    args = parser.parse_args(argv)
-    for flag, value in (("--speed", args.speed), ("--z-end", args.z_end), ("--fidelity", args.fidelity)):
-        if value is not None and not value > 0:
-            parser.error(f"{flag} must be > 0, got {value}")
-    if args.frame and args.fidelity is not None:
-        parser.error("--fidelity sets the re-parametrizer, which --frame does not use")
-    scene = tube_scene(args.n, args.speed, args.z_end, args.frame)
+def run_probe(n: int = 25, speed: float = 10.0, z_end: float = 400.0, frame: bool = False, target: str = "area",
+              fidelity: float = 1e3, echo=print) -> tuple[list[dict], list[tuple[float, float]]]:
+    """Run the probe; return one dict per step and the final radius profile [(depth, radius)] in nm."""
+    scene = tube_scene(n, speed, z_end, frame, target, fidelity)
     run = build(scene)
-    if args.fidelity is not None and run.reparametrizer is not None:
-        run.reparametrizer.fidelity = args.fidelity
-    print(f"f0 = {F0:.3f} pN, R0 = {R0:.1f} nm", flush=True)
+    echo(f"f0 = {F0:.3f} pN, R0 = {R0:.1f} nm")
     lines = []
     for rec in simulate(run.problem, run.motion, t_end=scene.time.t_end, dt=1.0, settings=run.settings,
                         refine_events=False, reparametrizer=run.reparametrizer):
         line = dict(step=rec.step, converged=rec.converged, z=rec.obstacle_positions[0][2],
                     force=rec.obstacle_forces[0], anchors=sum(rec.obstacle_forces[1:]),
-                    min_ratio=rec.min_area_ratio, max_ratio=rec.max_area_ratio)
+                    min_ratio=rec.min_area_ratio, max_ratio=rec.max_area_ratio, reason=rec.reason,
+                    outer=rec.outer_iterations, iterations=rec.iterations)
         lines.append(line)
-        print(f"step {rec.step:3d} converged {rec.converged!s:5} z {line['z']:6.1f} nm  F {line['force']:.3f} pN "
-              f"(F/f0 {line['force'] / F0:.3f})  anchors {line['anchors']:.2f} pN  sqrt(a/a0) "
-              f"{line['min_ratio']:.3f}..{line['max_ratio']:.3f}", flush=True)
+        echo(f"step {rec.step:3d} converged {rec.converged!s:5} z {line['z']:6.1f} nm  F {line['force']:.3f} pN "
+             f"(F/f0 {line['force'] / F0:.3f})  anchors {line['anchors']:.2f} pN  sqrt(a/a0) "
+             f"{line['min_ratio']:.3f}..{line['max_ratio']:.3f}")
         if not rec.converged:
+            echo(f"step {rec.step} did not converge: {rec.reason} ({rec.outer_iterations} outer, "
+                 f"{rec.iterations} L-BFGS iterations)")
             break
     with torch.no_grad():
         points = run.membrane().points
-    for depth, radius in radius_profile(points, float(points[:, 2].max()), (20, 40, 60, 80, 100, 140, 180)):
-        print(f"{depth:4.0f} nm below the tip: radius {radius:6.1f} nm ({radius / R0:.2f} R0)")
+    tip = float(points[:, 2].max())
+    profile = radius_profile(points, tip, [d for d in DEPTHS if d < tip])
+    for depth, radius in profile:
+        echo(f"{depth:4.0f} nm below the tip: radius {radius:6.1f} nm ({radius / R0:.2f} R0)")
+    return lines, profile
+
+
+def main(argv=None) -> list[dict]:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--n", type=int, default=25)
+    parser.add_argument("--speed", type=float, default=10.0, help="nm per 1 s step")
+    parser.add_argument("--z-end", type=float, default=400.0, help="nm")
+    parser.add_argument("--frame", action="store_true", help="edges held, no anchors, xyz unknowns")
+    parser.add_argument("--target", choices=("area", "metric"), default=None,
+                        help="what the re-parametrizer keeps regular (default area)")
+    parser.add_argument("--fidelity", type=float, default=None, help="re-parametrizer fidelity (default 1e3)")
+    args = parser.parse_args(argv)
+    for flag, value in (("--speed", args.speed), ("--z-end", args.z_end), ("--fidelity", args.fidelity)):
+        if value is not None and not value > 0:
+            parser.error(f"{flag} must be > 0, got {value}")
+    if args.frame and (args.fidelity is not None or args.target is not None):
+        parser.error("--fidelity and --target set the re-parametrizer, which --frame does not use")
+    lines, _ = run_probe(args.n, args.speed, args.z_end, args.frame, args.target or "area",
+                         1e3 if args.fidelity is None else args.fidelity, echo=lambda text: print(text, flush=True))
     return lines
 
 

@@ -68,14 +68,10 @@ def test_tethered_obstacles_script_writes_the_run_folder(tmp_path):
         assert (out / "figures" / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-def test_drift_probe_with_a_still_obstacle_balances_the_pressure():
+def test_drift_probe_with_a_still_obstacle_balances_the_pressure(load_script):
     """experiments/drift_probe.py --periods 1 --amplitude 0: every solve converges and the obstacle,
     which alone holds the sheet, carries the pressure on the sheet's projected area, mu_vol L (y1 - y0)."""
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("drift_probe", ROOT / "experiments" / "drift_probe.py")
-    probe = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(probe)
+    probe = load_script("experiments/drift_probe.py")
     lines = probe.main(["--periods", "1", "--amplitude", "0"])
     assert [line["step"] for line in lines] == [0, 10]
     for line in lines:
@@ -85,14 +81,10 @@ def test_drift_probe_with_a_still_obstacle_balances_the_pressure():
 
 
 @pytest.mark.parametrize("frame", [False, True], ids=["anchors", "frame"])
-def test_tube_probe_pushes_a_tent_into_the_sheet(frame):
+def test_tube_probe_pushes_a_tent_into_the_sheet(frame, load_script):
     """experiments/tube_probe.py on a 13 x 13 grid for 3 steps (to z = 28 nm): every solve converges and the
     force grows with the height, staying below f0 (the tube has not formed yet)."""
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("tube_probe", ROOT / "experiments" / "tube_probe.py")
-    probe = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(probe)
+    probe = load_script("experiments/tube_probe.py")
     lines = probe.main(["--n", "13", "--z-end", "30"] + (["--frame"] if frame else []))
     assert [line["step"] for line in lines] == [0, 1, 2, 3]
     assert all(line["converged"] for line in lines)
@@ -105,13 +97,11 @@ def test_tube_probe_pushes_a_tent_into_the_sheet(frame):
     (["--z-end", "-5"], "--z-end must be > 0"),
     (["--fidelity", "-1"], "--fidelity must be > 0"),
     (["--frame", "--fidelity", "10"], "which --frame does not use"),
+    (["--frame", "--target", "metric"], "which --frame does not use"),
+    (["--target", "volume"], "invalid choice"),
 ])
-def test_tube_probe_refuses_bad_flags(args, message, capsys):
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("tube_probe", ROOT / "experiments" / "tube_probe.py")
-    probe = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(probe)
+def test_tube_probe_refuses_bad_flags(args, message, capsys, load_script):
+    probe = load_script("experiments/tube_probe.py")
     with pytest.raises(SystemExit) as exit_info:
         probe.main(args)
     assert exit_info.value.code == 2 and message in capsys.readouterr().err

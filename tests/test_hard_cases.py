@@ -376,6 +376,37 @@ def test_a_thousand_steps_do_not_drift():
     print(assert_no_drift(records, ends))
 
 
+# ---------------------------------------------------------------------- large deformation: a tube
+@pytest.mark.slow
+def test_a_point_pulls_a_tube_several_radii_long_from_a_sheet_under_tension(load_script):
+    """experiments/tube_probe.py (25 x 25, sigma = 0.02 pN/nm, kappa = 82 pN nm) pushed to z = 398 nm.
+
+    Theory (Derenyi, Julicher & Prost 2002): a tube of radius R0 = sqrt(kappa/(2 sigma)) =
+    45.3 nm held by f0 = 2 pi sqrt(2 kappa sigma) = 11.38 pN, after a force barrier above f0.
+    Bounds: every step converged; the force peaks at 1.1-1.3 f0 before z = 250 nm and
+    settles to within 5 % of f0 (measured 2.5 % at h = 20 nm, 1.0 % at n = 33, h = 15.6 nm) over
+    the last 50 nm; the radius is within 7 % of R0 over 160 nm = 3.5 R0 of the tube
+    (60-220 nm below the tip); sqrt(a)/sqrt(a0) stays in [0.95, 2.5] at every step.
+    """
+    probe = load_script("experiments/tube_probe.py")
+    lines, profile = probe.run_probe(n=25, z_end=400.0, echo=lambda text: None)
+    assert [line["step"] for line in lines] == list(range(41))
+    assert all(line["converged"] for line in lines)
+    z = np.array([line["z"] for line in lines])
+    force = np.array([line["force"] for line in lines]) / probe.F0
+    peak = int(np.argmax(force))
+    assert 1.1 < force[peak] < 1.3 and z[peak] < 250.0, (z[peak], force[peak])
+    plateau = force[z >= 350.0]
+    assert len(plateau) == 5 and np.abs(plateau - 1.0).max() < 0.05, plateau
+    radii = {depth: radius / probe.R0 for depth, radius in profile}
+    tube = [radii[d] for d in (60, 80, 100, 140, 180, 220)]
+    assert max(abs(r - 1.0) for r in tube) < 0.07, radii
+    lo, hi = min(line["min_ratio"] for line in lines), max(line["max_ratio"] for line in lines)
+    assert 0.95 <= lo and hi <= 2.5, (lo, hi)
+    print(f"tube: peak {force[peak]:.3f} f0 at z = {z[peak]:.0f} nm, plateau {plateau.min():.3f}..{plateau.max():.3f} f0, "
+          f"radius {min(tube):.3f}..{max(tube):.3f} R0, sqrt(a)/sqrt(a0) {lo:.3f}..{hi:.3f}")
+
+
 # ---------------------------------------------------------------------- 6. aspect ratios, smallest grid
 def _ripple_bending(amplitude, wavelength, length, mu_bend=82.0, n=20001):
     """Exact 2 mu int H^2 dsigma of z = A sin(2 pi u / wavelength) over u in [0, wavelength], times length."""

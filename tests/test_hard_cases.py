@@ -160,13 +160,13 @@ def test_nan_trial_points_on_a_membrane_are_never_accepted():
             return total * math.nan, {k: v * math.nan for k, v in parts.items()}
         return total, parts
 
-    start = float(run.problem()[0])
+    start = float(run.problem()[0].detach())
     optimizer = PreconditionedLBFGS([x], max_iter=10)
     optimizer.set_preconditioner(run.problem.preconditioner())
     res = optimizer.step(closure)
     assert math.isfinite(res.energy) and res.energy < start
     assert torch.isfinite(x).all() and float(x.detach()[..., 2].min()) >= accepted_floor
-    assert float(run.problem()[0]) == pytest.approx(res.energy, rel=1e-12)
+    assert float(run.problem()[0].detach()) == pytest.approx(res.energy, rel=1e-12)
 
 
 def test_raising_closure_on_a_membrane_restores_an_accepted_point():
@@ -183,10 +183,10 @@ def test_raising_closure_on_a_membrane_restores_an_accepted_point():
         accepted.append((x.detach().clone(), float(out[0])))
         return out
 
-    start = float(run.problem()[0])
+    start = float(run.problem()[0].detach())
     with pytest.raises(RuntimeError, match="injected"):
         PreconditionedLBFGS([x], max_iter=40).step(closure)
-    energy = float(run.problem()[0])
+    energy = float(run.problem()[0].detach())
     assert energy <= start
     # the restored point is one of the points evaluated before the fault (a start or an accepted step)
     assert any(torch.equal(x.detach(), p) for p, _ in accepted)
@@ -194,7 +194,7 @@ def test_raising_closure_on_a_membrane_restores_an_accepted_point():
 
 def test_zero_gradient_on_a_flat_sheet_returns_at_once():
     membrane = Membrane(9, 9, L, L, q=2)
-    area = float(membrane.area())
+    area = float(membrane.area().detach())
     problem = QuasistaticProblem(membrane, {"bending": Bending(82.0), "area": AreaGlobal(1e-3, area)})
     start = membrane.control_points.detach().clone()
     res = PreconditionedLBFGS([membrane.control_points]).step(problem.closure)
@@ -208,7 +208,7 @@ def test_no_obstacles_flat_sheet_is_a_minimum():
     summary = relax(run)
     assert summary.converged and summary.outer_iterations == 0, summary.reason
     total, _ = run.problem()
-    assert float(total) == pytest.approx(0.0, abs=1e-12)
+    assert float(total.detach()) == pytest.approx(0.0, abs=1e-12)
 
 
 def test_empty_obstacle_set_with_push_and_tether():
@@ -507,7 +507,7 @@ def test_flat_collapsed_band_recovers():
     problem = QuasistaticProblem(membrane, {"bending": Bending(82.0), "area": AreaGlobal(1e-3, L * L)})
     res = PreconditionedLBFGS([membrane.control_points], max_iter=50).step(problem.closure)
     assert res.converged, res.reason
-    assert float(membrane.area()) == pytest.approx(L * L, rel=1e-6)
+    assert float(membrane.area().detach()) == pytest.approx(L * L, rel=1e-6)
 
 
 def test_exactly_degenerate_elements_raise_a_named_error():

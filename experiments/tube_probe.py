@@ -1,7 +1,7 @@
 """The tube case of issue 7: a point pushed into a flat sheet under tension pulls a tube.
 
     python experiments/tube_probe.py [--n 25] [--speed 10] [--z-end 400] [--target area] [--fidelity 1e3]
-                                     [--frame]
+                                     [--frame] [--out runs/tube]
 
 A 500 x 500 nm sheet (periodic in x, n x n grid, radon7 q = 1) with bending kappa = 82 pN nm
 and a surface tension sigma = 0.02 pN/nm ([effects.tension]: a lipid reservoir, so the
@@ -22,12 +22,16 @@ axis of the surface samples within 5 nm of each depth).  ``--frame`` instead hol
 two free edges where they start ([effects.edges], a frame), drops the anchors and takes
 free xyz control points with a mesh regularity of 1e-4 pN/nm as the gauge (no
 re-parametrization; its solves stall at z = 118 nm, docs/hard-cases.md).  tests/test_hard_cases.py
-runs the default as the tube case.
+runs the default as the tube case.  ``--out`` writes ``tube.png`` (force against height,
+radius against depth, a section of the final shape), ``tube.ply`` (the final mesh) and ``tube.json``
+(the step lines and the radius profile) there.
 """
 from __future__ import annotations
 
 import argparse
+import json
 import math
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -79,8 +83,39 @@ def radius_profile(points: torch.Tensor, tip: float, depths) -> list[tuple[float
     return [(d, float(r[(points[:, 2] - (tip - d)).abs() < 5.0].median())) for d in depths]
 
 
+def save_outputs(out: Path, lines: list[dict], membrane, points: torch.Tensor) -> None:
+    """tube.png, tube.ply and tube.json in ``out`` (see the module docstring)."""
+    from matplotlib.figure import Figure
+
+    out.mkdir(parents=True, exist_ok=True)
+    mesh = membrane.to_trimesh(q=4)  # 16 triangles per element
+    mesh.export(out / "tube.ply")
+    tip = float(points[:, 2].max())
+    dense = radius_profile(points, tip, np.arange(10.0, tip, 10.0))
+    fig = Figure(figsize=(13.0, 4.2))
+    ax = fig.add_subplot(1, 3, 1)
+    ax.plot([line["z"] for line in lines], [line["force"] / F0 for line in lines], "o-", ms=3)
+    ax.axhline(1.0, color="grey", lw=0.8, ls="--")
+    ax.set(xlabel="obstacle height z (nm)", ylabel="force F / f0", title=f"f0 = {F0:.2f} pN")
+    ax = fig.add_subplot(1, 3, 2)
+    ax.plot([d for d, _ in dense], [r / R0 for _, r in dense], "o-", ms=3)
+    ax.axhline(1.0, color="grey", lw=0.8, ls="--")
+    ax.set(xlabel="depth below the tip (nm)", ylabel="radius / R0", ylim=(0.0, 3.0), title=f"R0 = {R0:.1f} nm")
+    ax = fig.add_subplot(1, 3, 3)
+    v = np.asarray(mesh.vertices)
+    cut = v[np.abs(v[:, 1] - L / 2) < 4.0]  # mesh vertices within 4 nm of the plane y = L/2
+    ax.plot(cut[:, 0] - L / 2, cut[:, 2], ".", ms=2)
+    for side in (-R0, R0):
+        ax.axvline(side, color="grey", lw=0.8, ls="--")
+    ax.set(xlabel="x - L/2 (nm)", ylabel="z (nm)", title="final shape, section y = L/2 (dashed: x = +-R0)")
+    ax.set_aspect("equal")
+    fig.tight_layout()
+    fig.savefig(out / "tube.png", dpi=110)
+    (out / "tube.json").write_text(json.dumps({"f0": F0, "R0": R0, "lines": lines, "profile": dense}, indent=1))
+
+
 def run_probe(n: int = 25, speed: float = 10.0, z_end: float = 400.0, frame: bool = False, target: str = "area",
-              fidelity: float = 1e3, echo=print) -> tuple[list[dict], list[tuple[float, float]]]:
+              fidelity: float = 1e3, echo=print, out: Path | None = None) -> tuple[list[dict], list[tuple[float, float]]]:
     """Run the probe; return one dict per step and the final radius profile [(depth, radius)] in nm."""
     scene = tube_scene(n, speed, z_end, frame, target, fidelity)
     run = build(scene)
@@ -106,6 +141,9 @@ def run_probe(n: int = 25, speed: float = 10.0, z_end: float = 400.0, frame: boo
     profile = radius_profile(points, tip, [d for d in DEPTHS if d < tip])
     for depth, radius in profile:
         echo(f"{depth:4.0f} nm below the tip: radius {radius:6.1f} nm ({radius / R0:.2f} R0)")
+    if out is not None:
+        save_outputs(Path(out), lines, run.membrane, points)
+        echo(f"wrote {Path(out) / 'tube.png'}, tube.ply and tube.json")
     return lines, profile
 
 
@@ -118,6 +156,7 @@ def main(argv=None) -> list[dict]:
     parser.add_argument("--target", choices=("area", "metric"), default=None,
                         help="what the re-parametrizer keeps regular (default area)")
     parser.add_argument("--fidelity", type=float, default=None, help="re-parametrizer fidelity (default 1e3)")
+    parser.add_argument("--out", type=Path, default=None, help="folder for tube.png, tube.ply and tube.json")
     args = parser.parse_args(argv)
     for flag, value in (("--speed", args.speed), ("--z-end", args.z_end), ("--fidelity", args.fidelity)):
         if value is not None and not value > 0:
@@ -125,7 +164,8 @@ def main(argv=None) -> list[dict]:
     if args.frame and (args.fidelity is not None or args.target is not None):
         parser.error("--fidelity and --target set the re-parametrizer, which --frame does not use")
     lines, _ = run_probe(args.n, args.speed, args.z_end, args.frame, args.target or "area",
-                         1e3 if args.fidelity is None else args.fidelity, echo=lambda text: print(text, flush=True))
+                         1e3 if args.fidelity is None else args.fidelity, echo=lambda text: print(text, flush=True),
+                         out=args.out)
     return lines
 
 

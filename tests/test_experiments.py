@@ -92,6 +92,23 @@ def test_tube_probe_pushes_a_tent_into_the_sheet(frame, load_script):
     assert forces[0] == 0.0 and 0.0 < forces[1] < forces[2] < forces[3] < probe.F0
 
 
+def test_tube_probe_writes_a_figure_a_mesh_and_its_lines(tmp_path, load_script):
+    """--out: tube.png is a real image, tube.ply loads back with trimesh, tube.json holds every step line."""
+    import json
+
+    import matplotlib.image
+
+    probe = load_script("experiments/tube_probe.py")
+    lines = probe.main(["--n", "13", "--z-end", "20", "--out", str(tmp_path)])
+    image = matplotlib.image.imread(tmp_path / "tube.png")
+    assert image.ndim == 3 and image.shape[0] > 300 and image.shape[1] > 1000 and image.std() > 0.01
+    mesh = trimesh.load(tmp_path / "tube.ply")
+    assert len(mesh.faces) > 1000 and mesh.vertices[:, 2].max() > 10.0  # the tent's tip is in the mesh
+    saved = json.loads((tmp_path / "tube.json").read_text())
+    assert saved["lines"] == lines and saved["f0"] == probe.F0
+    assert saved["profile"] and all(depth > 0 for depth, _ in saved["profile"])
+
+
 @pytest.mark.parametrize("args, message", [
     (["--speed", "0"], "--speed must be > 0"),
     (["--z-end", "-5"], "--z-end must be > 0"),

@@ -63,17 +63,15 @@ def tube_scene(n: int, speed: float, z_end: float, frame: bool = False, target: 
                     "tether": {"mu_tether": 0.5, "f_max": 50.0}},
         "obstacles": [pusher] + anchors,
         "time": {"dt": 1.0, "t_end": z_end / speed},
-        "solver": {"grad_tol": 1e-3, "max_outer": 30, "max_iter": 100, "coordinates": "normal",
-                   "reparametrize": True, "reparametrize_target": target, "reparametrize_iter": 50,
-                   "reparametrize_fidelity": fidelity},
+        "solver": {"grad_tol": 1e-3, "max_outer": 30, "max_iter": 100},
     }
     if frame:
         data["obstacles"] = [pusher]
         data["effects"].pop("tether")
         data["effects"].update(edges={"mu_edge": 100.0}, mesh={"mu_mesh": 1e-4})
-        data["solver"].update(coordinates="control_points", reparametrize=False)
-        for key in ("reparametrize_target", "reparametrize_iter", "reparametrize_fidelity"):
-            data["solver"].pop(key)
+    else:
+        data["solver"].update(coordinates="normal", reparametrize=True, reparametrize_target=target,
+                              reparametrize_iter=50, reparametrize_fidelity=fidelity)
     return Scene.from_dict(data)
 
 

@@ -52,6 +52,9 @@ from ..optim import PreconditionedLBFGS
 from ..optim.preconditioner import isotropic_point_gram, local_hessian_preconditioner
 
 
+TARGETS = ("metric", "area")  # what the re-parametrization keeps regular (see the module docstring)
+
+
 def surface_offset(points: torch.Tensor, old: Geometry) -> torch.Tensor:
     """Signed distance e (N,) of points (N, 3) from the old surface near r_old(s), to second order.
 
@@ -95,8 +98,8 @@ class Reparametrizer(nn.Module):
             raise ValueError(f"fidelity must be a positive finite number, got {fidelity!r}")
         if not isinstance(max_iter, int) or max_iter < 1:
             raise ValueError(f"max_iter must be an integer >= 1, got {max_iter!r}")
-        if target not in ("metric", "area"):
-            raise ValueError(f"target must be 'metric' or 'area', got {target!r}")
+        if target not in TARGETS:
+            raise ValueError(f"target must be one of {TARGETS}, got {target!r}")
         if not (shear > 0 and np.isfinite(shear)):
             raise ValueError(f"shear must be a positive finite number, got {shear!r}")
         self.fidelity = float(fidelity)
@@ -105,6 +108,10 @@ class Reparametrizer(nn.Module):
         self.target = target
         self.shear = float(shear)
         self.mesh = MeshRegularity(2.0, reference)  # mu_mesh / 2 = 1: the integral itself
+
+    def log_area_ratio(self, geometry: Geometry) -> float:
+        """ln(A/A0): the log of the area of ``geometry`` over that of the reference (not differentiated)."""
+        return float(torch.log(geometry.weights.detach().sum() / self.mesh.ref_weights.sum()))
 
     def regularity(self, geometry: Geometry, log_mean: float | None = None) -> torch.Tensor:
         """The regularity integral (nm^2) over d sigma_0: zero for the initial parametrization.
@@ -116,7 +123,7 @@ class Reparametrizer(nn.Module):
         if self.target == "metric":
             return self.mesh(geometry)
         if log_mean is None:
-            log_mean = float(torch.log(geometry.weights.detach().sum() / self.mesh.ref_weights.sum()))
+            log_mean = self.log_area_ratio(geometry)
         density = area_shear_density(geometry.metric, self.mesh.ref_metric, log_mean, self.shear)
         return integrate(density, self.mesh.ref_weights)
 
@@ -128,7 +135,7 @@ class Reparametrizer(nn.Module):
         with torch.no_grad():
             old = membrane()
             old_line = membrane.boundary(self.points_per_cell).geometry
-            log_mean = float(torch.log(old.weights.sum() / self.mesh.ref_weights.sum()))
+            log_mean = self.log_area_ratio(old)
             start = float(self.regularity(old, log_mean))
 
         def shape_term(geo: Geometry) -> torch.Tensor:

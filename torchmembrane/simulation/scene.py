@@ -91,6 +91,7 @@ except ModuleNotFoundError:  # Python 3.10
 
 from ..geometry.basis import MIN_N1, MIN_N2
 from ..geometry.quadrature import RULES
+from .remesh import TARGETS as REPARAMETRIZE_TARGETS
 
 DTYPES = {"float64": torch.float64, "float32": torch.float32}
 SHAPES = ("flat", "hairpin")
@@ -782,7 +783,7 @@ class SolverConfig(_Section):
     def __post_init__(self):
         _set(self, "reparametrize", _boolean("reparametrize", self.reparametrize))
         _set(self, "reparametrize_target", _choice("reparametrize_target", self.reparametrize_target,
-                                                   ("metric", "area")))
+                                                   REPARAMETRIZE_TARGETS))
         _set(self, "reparametrize_iter", _integer("reparametrize_iter", self.reparametrize_iter, low=1))
         _set(self, "reparametrize_fidelity", _positive("reparametrize_fidelity", self.reparametrize_fidelity))
         _set(self, "coordinates", _choice("coordinates", self.coordinates, ("normal", "control_points")))

@@ -42,23 +42,37 @@ def _committed(folder: Path) -> list[Path]:
     return sorted((folder / "checkpoints").glob("checkpoint_*.pt.sha256"))
 
 
+def _newest_committed_step(folder: Path) -> int:
+    """The step of the newest committed checkpoint in folder, 0 if none (older ones are pruned as the run goes)."""
+    return max((int(p.name.split("_")[1].split(".")[0]) for p in _committed(folder)), default=0)
+
+
 @pytest.mark.slow
 def test_sigkill_then_resume_repeats_the_uninterrupted_run_bitwise(tmp_path):
-    scene = small_scene_toml(tmp_path)
+    scene = small_scene_toml(tmp_path, t_end=1.0)
     a, b = tmp_path / "A", tmp_path / "B"
     done = _run(scene, a)
     assert done.returncode == 0, done.stderr
+    n_steps = len(read_records(a))
+    # the wall time of one step, from the commit times of the checkpoints run A kept
+    stamps = sorted(p.stat().st_mtime for p in _committed(a))
+    step_time = min(later - earlier for earlier, later in zip(stamps, stamps[1:]))
 
+    # Kill after a seeded step k at a seeded moment within the next step: mid-step, mid-write or between
+    # the two renames. k leaves at least two steps to go, so the kill lands before the run ends (the
+    # old version slept up to 2 s after the first commit and sometimes killed a run that had finished).
+    rng = random.Random(20261216)
+    k = rng.randint(1, n_steps - 3)
+    delay = rng.uniform(0.0, step_time)
     proc = subprocess.Popen([*CLI, "run", str(scene), "--out", str(b), "--no-progress"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         deadline = time.monotonic() + 300
-        while not _committed(b):
-            assert proc.poll() is None, "the run ended before it wrote a checkpoint"
-            assert time.monotonic() < deadline, "no checkpoint within 300 s"
-            time.sleep(0.05)
-        # a random moment after the first commit: possibly mid-step, mid-write or between the two renames
-        time.sleep(random.uniform(0.0, 2.0))
+        while _newest_committed_step(b) < k:
+            assert proc.poll() is None, f"the run ended before it committed checkpoint {k}"
+            assert time.monotonic() < deadline, f"no checkpoint {k} within 300 s"
+            time.sleep(0.01)
+        time.sleep(delay)
         assert proc.poll() is None, "the run finished before it could be killed"
         os.kill(proc.pid, signal.SIGKILL)
         assert proc.wait(timeout=30) == -signal.SIGKILL
@@ -66,6 +80,7 @@ def test_sigkill_then_resume_repeats_the_uninterrupted_run_bitwise(tmp_path):
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+    assert _newest_committed_step(b) < n_steps, f"killed at step {k} + {delay:.2f} s, after the last step"
     assert not (b / "final_state.pt").exists()
 
     resumed = _run(scene, b, "--resume")

@@ -219,7 +219,7 @@ def test_empty_obstacle_set_with_push_and_tether():
     summary = solve(problem, PreconditionedLBFGS([membrane.control_points]), SETTINGS)
     assert summary.converged, summary.reason
     total, parts = problem()
-    assert float(parts["push"]) == 0.0 and float(parts["tether"]) == 0.0 and float(total) == 0.0
+    assert [float(t.detach()) for t in (parts["push"], parts["tether"], total)] == [0.0, 0.0, 0.0]
 
 
 def test_obstacles_far_from_the_membrane_exert_no_force():
@@ -235,7 +235,7 @@ def test_obstacles_far_from_the_membrane_exert_no_force():
     assert torch.count_nonzero(forces["push"]) == 0 and torch.count_nonzero(forces["tether"]) == 0
     assert float(forces["distance"].min()) >= 1e4 - 1e-6
     _, parts = run.problem()
-    assert float(parts["push"]) == 0.0
+    assert float(parts["push"].detach()) == 0.0
 
 
 # ---------------------------------------------------------------------- 5. all tethers broken
@@ -284,7 +284,7 @@ def test_a_tether_breaks_inside_a_minimization():
 
     def spy(geometry=None):
         d = distances(geometry)
-        seen.append((len(records), float(d[0])))
+        seen.append((len(records), float(d[0].detach())))
         return d
 
     run.problem.distances = spy
@@ -430,10 +430,10 @@ def test_extreme_aspect_ratio_ripple(n1, n2, along):
     geo = membrane()
     exact = _ripple_bending(amplitude, L, L)
     bending = Bending(82.0)(geo)
-    assert float(bending) == pytest.approx(exact, rel=0.02)
+    assert float(bending.detach()) == pytest.approx(exact, rel=0.02)
     (grad,) = torch.autograd.grad(bending, membrane.control_points)
     assert torch.isfinite(grad).all()
-    assert float(geo.area_element.min()) > 0.5 * float(geo.area_element.max())
+    assert float(geo.area_element.min().detach()) > 0.5 * float(geo.area_element.max().detach())
 
 
 @pytest.mark.parametrize("n1, n2", [(3, 2), (3, 33), (33, 3)])
@@ -446,13 +446,13 @@ def test_small_and_thin_grids_reproduce_a_tilted_plane(n1, n2):
 
     membrane = Membrane.fit(fn, n1, n2, L, L, q=2)
     geo = membrane()
-    assert float(geo.area) == pytest.approx(L * L * math.sqrt(1 + slope**2), rel=1e-10)
+    assert float(geo.area.detach()) == pytest.approx(L * L * math.sqrt(1 + slope**2), rel=1e-10)
     normal = torch.tensor([0.0, -slope, 1.0], dtype=torch.float64) / math.sqrt(1 + slope**2)
     torch.testing.assert_close(geo.normals, normal.expand_as(geo.normals), atol=1e-10, rtol=0)
-    assert float(geo.mean_curvature.abs().max()) < 1e-12
+    assert float(geo.mean_curvature.abs().max().detach()) < 1e-12
     d = membrane.signed_distance(torch.tensor([[L / 2, L / 2, slope * L / 2 - 7.0]], dtype=torch.float64),
                                  method="exact")
-    assert float(d) == pytest.approx(7.0 / math.sqrt(1 + slope**2), rel=1e-9)
+    assert float(d.detach()) == pytest.approx(7.0 / math.sqrt(1 + slope**2), rel=1e-9)
     energy = Bending(82.0)(geo) + AreaGlobal(1e-3, 0.9 * L * L)(geo)
     (grad,) = torch.autograd.grad(energy, membrane.control_points)
     assert torch.isfinite(grad).all()
@@ -469,8 +469,8 @@ def test_smallest_grid_cylinder_is_finite_but_unresolved():
     geo = membrane()
     bending = Bending(82.0)(geo)
     (grad,) = torch.autograd.grad(bending, membrane.control_points)
-    assert math.isfinite(float(bending)) and torch.isfinite(grad).all()
-    assert float(geo.area_element.min()) > 0
+    assert math.isfinite(float(bending.detach())) and torch.isfinite(grad).all()
+    assert float(geo.area_element.min().detach()) > 0
 
 
 # ---------------------------------------------------------------------- 7. degenerate area elements
@@ -488,10 +488,10 @@ def test_nearly_degenerate_elements_give_finite_energies_and_a_safe_solver():
     """sqrt(a) ~ 1e-14: no error, no regularization; energies are finite (huge) and the solver never accepts NaN."""
     membrane = _collapsed(1e-12)
     geo = membrane()
-    assert float(geo.area_element.min()) < 1e-12
+    assert float(geo.area_element.min().detach()) < 1e-12
     problem = QuasistaticProblem(membrane, {"bending": Bending(82.0), "area": AreaGlobal(1e-3, L * L)})
     total, parts = problem()
-    assert math.isfinite(float(total)) and float(parts["bending"]) > 1e6  # H ~ 1 / sqrt(a)
+    assert math.isfinite(float(total.detach())) and float(parts["bending"].detach()) > 1e6  # H ~ 1 / sqrt(a)
     start = membrane.control_points.detach().clone()
     res = PreconditionedLBFGS([membrane.control_points], max_iter=20).step(problem.closure)
     assert math.isfinite(res.energy) and res.energy <= res.energy_start
@@ -503,7 +503,7 @@ def test_nearly_degenerate_elements_give_finite_energies_and_a_safe_solver():
 def test_flat_collapsed_band_recovers():
     """A planar band with sqrt(a) ~ 1e-16 (rounding): H = 0 there, and the area penalty re-expands it."""
     membrane = _collapsed(0.0, bumps=False)
-    assert float(membrane().area_element.min()) < 1e-15
+    assert float(membrane().area_element.min().detach()) < 1e-15
     problem = QuasistaticProblem(membrane, {"bending": Bending(82.0), "area": AreaGlobal(1e-3, L * L)})
     res = PreconditionedLBFGS([membrane.control_points], max_iter=50).step(problem.closure)
     assert res.converged, res.reason
@@ -517,7 +517,7 @@ def test_exactly_degenerate_elements_raise_a_named_error():
     x = membrane.control_points.detach().clone()
     x[..., 1] = 0.0
     membrane = membrane.like(x)
-    assert float(membrane().area_element.max()) == 0.0
+    assert float(membrane().area_element.max().detach()) == 0.0
     problem = QuasistaticProblem(membrane, {"bending": Bending(82.0), "area": AreaGlobal(1e-3, L * L)})
     with pytest.raises(FloatingPointError, match="bending"):
         PreconditionedLBFGS([membrane.control_points]).step(problem.closure)

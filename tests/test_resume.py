@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from torchmembrane.io.checkpoint import checkpoint_path, load_latest_checkpoint, save_checkpoint
+from torchmembrane.io.checkpoint import checkpoint_path, list_checkpoints, load_latest_checkpoint, save_checkpoint
 from torchmembrane.io.render import read_records
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -38,13 +38,15 @@ def _run(scene: Path, out: Path, *extra: str) -> subprocess.CompletedProcess:
                           capture_output=True, text=True, timeout=600)
 
 
-def _committed(folder: Path) -> list[Path]:
-    return sorted((folder / "checkpoints").glob("checkpoint_*.pt.sha256"))
+def _committed(folder: Path) -> list[tuple[int, Path]]:
+    """(step, checksum file) of the committed checkpoints of a run folder (older ones are pruned as it goes)."""
+    found = list_checkpoints(folder / "checkpoints")
+    return [(step, checksum) for step, path in found if (checksum := path.with_name(path.name + ".sha256")).exists()]
 
 
 def _newest_committed_step(folder: Path) -> int:
-    """The step of the newest committed checkpoint in folder, 0 if none (older ones are pruned as the run goes)."""
-    return max((int(p.name.split("_")[1].split(".")[0]) for p in _committed(folder)), default=0)
+    """The step of the newest committed checkpoint of a run folder, 0 if none."""
+    return max((step for step, _ in _committed(folder)), default=0)
 
 
 @pytest.mark.slow
@@ -55,7 +57,7 @@ def test_sigkill_then_resume_repeats_the_uninterrupted_run_bitwise(tmp_path):
     assert done.returncode == 0, done.stderr
     n_steps = len(read_records(a))
     # the wall time of one step, from the commit times of the checkpoints run A kept
-    stamps = sorted(p.stat().st_mtime for p in _committed(a))
+    stamps = sorted(checksum.stat().st_mtime for _, checksum in _committed(a))
     step_time = min(later - earlier for earlier, later in zip(stamps, stamps[1:]))
 
     # Kill after a seeded step k at a seeded moment within the next step: mid-step, mid-write or between

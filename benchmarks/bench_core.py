@@ -68,8 +68,8 @@ def main(argv=None):
     rows["scipy: six products B @ Y"] = timed(lambda: matrix @ y_np, args.repeat)
     rows["scipy: transpose products B^T @ G"] = timed(lambda: matrix_t @ g_np, args.repeat)
     with torch.no_grad():
-        rows["torch sparse: six products"] = timed(lambda: sparse_mem._derivatives(), args.repeat)
-        rows["element: six products"] = timed(lambda: fitted._derivatives(), args.repeat)
+        rows["torch sparse: six products"] = timed(lambda: sparse_mem.derivatives(), args.repeat)
+        rows["element: six products"] = timed(lambda: fitted.derivatives(), args.repeat)
         rows["element: forward (products + geometry)"] = timed(lambda: fitted(), args.repeat)
         rows["torch sparse: forward"] = timed(lambda: sparse_mem(), args.repeat)
     rows["element: forward + backward of bending + area"] = timed(fwd_bwd(fitted), args.repeat)
@@ -77,7 +77,7 @@ def main(argv=None):
 
     base = rows["scipy: six products B @ Y"]
     elem_fwd = rows["element: forward (products + geometry)"]
-    mem_element = sum(b.numel() * b.element_size() for name, b in fitted.named_buffers())
+    mem_element = sum(b.numel() * b.element_size() for b in fitted.basis.buffers())
     sparse_bytes = matrix.data.nbytes + matrix.indices.nbytes + matrix.indptr.nbytes
     print(f"# Core benchmark ({datetime.date.today()}, {os.cpu_count()} cores, {args.threads} threads, "
           f"n1 = n2 = {args.n}, q = {args.q}, {fitted.num_points} points, {fitted.grid.num_control} control points)\n")

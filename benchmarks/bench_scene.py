@@ -51,8 +51,7 @@ def main(argv=None) -> None:
         run = build(Scene.from_dict(data))
         records, times = [], []
         start = time.perf_counter()
-        for rec in simulate(run.problem, run.motion, t_end=0.1 * steps, dt=0.1, settings=run.settings,
-                            reparametrizer=run.reparametrizer, refine_events=False):
+        for rec in simulate(run, t_end=0.1 * steps, dt=0.1, refine_events=False):
             times.append(time.perf_counter() - start)
             records.append(rec)
             start = time.perf_counter()
@@ -68,10 +67,9 @@ def main(argv=None) -> None:
         data["membrane"] = {**base["membrane"], "n1": 9, "n2": 13}
     run = build(Scene.from_dict(data))
     start = time.perf_counter()
-    records = list(simulate(run.problem, run.motion, t_end=t_end, dt=data["time"]["dt"], settings=run.settings,
-                            reparametrizer=run.reparametrizer))
+    records = list(simulate(run))  # the scene's t_end, dt, event refinement and solver config
     wall = time.perf_counter() - start
-    ruptures = [(r.time, i) for r in records for i in r.ruptures]
+    ruptures = [(r.time, e["obstacle"]) for r in records for e in r.events if e["kind"] == "rupture"]
     print()
     print("| scene | grid | simulated (s) | steps | wall (s) | L-BFGS iterations | unconverged steps | ruptures (t, obstacle) |")
     print("|---|---|---|---|---|---|---|---|")

@@ -4,15 +4,17 @@
                                       [--n1 N --n2 N --q Q] [--out benchmarks/results/solver.md | --no-write]
 
 The scene is experiments/scenes/tethered_obstacles.toml (the paper's model problem).  A
-first run of ``simulate`` brings the membrane to the start of each measured step and
-saves its state (control points, obstacle positions, tethered mask): t = 0 (after the
-initial relaxation), 0.5 s and 1.4 s (fixed steps of dt = 0.1 s, no event refinement), so the measured steps end at t = 0.1 s, 0.6 s
+first run of the time loop (``Simulation``) brings the membrane to the start of each
+measured step and saves its state (``Simulation.state()``: control points, obstacles,
+processes): t = 0 (after the initial relaxation), 0.5 s and 1.4 s (fixed steps of
+dt = 0.1 s, no event refinement), so the measured steps end at t = 0.1 s, 0.6 s
 (the bulge growing) and 1.5 s (coming back).  ``--quick`` relaxes at t = 0 only and
 measures the first step.
 
 Each measured step is what the time loop does first: restore the state, re-parametrize,
-move the obstacles to t + dt, freeze the contact points and the frozen shape, and
-minimise over the normal coordinates w (simulation.coordinates) from w = 0 down to
+move the obstacles to t + dt (without the tether predictor), freeze the contact points
+and the frozen shape, and minimise over the normal coordinates w (simulation.coordinates)
+from w = 0 down to
 
     max |dE/dw| <= tol = grad_tol * force_scale(problem)       (the scene's grad_tol)
 
@@ -36,7 +38,6 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import math
 import os
 import statistics
 import sys
@@ -106,8 +107,9 @@ def main(argv=None) -> int:
     from torchmembrane.optim import PreconditionedLBFGS
     from torchmembrane.simulation.build import build
     from torchmembrane.simulation.coordinates import NormalCoordinates
-    from torchmembrane.simulation.loop import force_scale, simulate
+    from torchmembrane.simulation.loop import Simulation
     from torchmembrane.simulation.scene import Scene, load_scene
+    from torchmembrane.simulation.solver import force_scale
 
     torch.set_num_threads(args.threads)
 
@@ -124,37 +126,23 @@ def main(argv=None) -> int:
     starts = STARTS_QUICK if args.quick else STARTS_FULL
 
     # ---------------------------------------------------------------- reach the start states
-    def snapshot():
-        return (membrane.control_points.detach().clone(), obstacles.points.detach().clone(),
-                obstacles.tethered.detach().clone())
-
-    saved = {}
+    saved = {}  # start time -> SimulationState
     prep_start = time.perf_counter()
     # fixed steps of DT: with refine_events the loop cuts steps into dt/4 while a tether is
     # near F_max, and the records then miss t = 0.5 and 1.4
-    records = simulate(problem, run.motion, t_end=max(max(starts), DT), dt=DT, settings=settings,
-                       reparametrizer=run.reparametrizer, refine_events=False)
+    sim = Simulation(run, t_end=max(max(starts), DT), dt=DT, settings=settings, refine_events=False)
     prep_records = []
-    for rec in records:
+    while not sim.done and len(saved) < len(starts):
+        rec = sim.step()
         prep_records.append(rec)
         for t in starts:
             if abs(rec.time - t) < 1e-6:
-                saved[t] = snapshot()
-        if len(saved) == len(starts):
-            break
-    records.close()
+                saved[t] = sim.state()
     prep_seconds = time.perf_counter() - prep_start
     missing = [t for t in starts if t not in saved]
     if missing:
-        raise RuntimeError(f"simulate never yielded a record at t = {missing} (times: {[r.time for r in prep_records]})")
+        raise RuntimeError(f"the time loop never reached t = {missing} (times: {[r.time for r in prep_records]})")
     prep_unconverged = [(r.time, r.reason) for r in prep_records if not r.converged]
-
-    def restore(state):
-        x, points, tethered = state
-        with torch.no_grad():
-            membrane.control_points.copy_(x)
-            obstacles.tethered.copy_(tethered)
-        obstacles.move_to(points)
 
     # ---------------------------------------------------------------- the three solvers
     def method_ours(coords, tol):
@@ -164,7 +152,8 @@ def main(argv=None) -> int:
                                   grad_tol_abs=tol)
         opt.set_preconditioner(problem.hessian().factorize(w, reduction=coords.reduction()))
         precond = time.perf_counter() - start
-        res = opt.step(lambda: coords.closure(problem.closure))
+        opt.step(lambda: coords.closure(problem.closure))
+        res = opt.last_result
         wall = time.perf_counter() - start
         return dict(wall=wall, precond=precond, iterations=res.iterations, evaluations=res.evaluations,
                     stop=res.reason)
@@ -220,11 +209,11 @@ def main(argv=None) -> int:
     # ---------------------------------------------------------------- measure
     results = []  # (t_end, tol, {method: row})
     for t0 in starts:
-        restore(saved[t0])
+        sim.restore(saved[t0])
         if run.reparametrizer is not None:
             run.reparametrizer.step(membrane)
-        obstacles.move_to(run.motion(t0 + DT))
-        problem.set_friction_reference()
+        obstacles.move_to(run.motion(t0 + DT, obstacles))
+        problem.start_solve()
         start_x = membrane.control_points.detach().clone()
         coords = NormalCoordinates(membrane)
         tol = settings.grad_tol * force_scale(problem)
@@ -326,7 +315,7 @@ def _render(args, argv, scene, membrane, results, prep_seconds, prep_unconverged
         "* ours: wall time includes building + factorizing the preconditioner; "
         "evaluations = energy + gradient evaluations counted in the closure; energy and gradient re-evaluated "
         "at each method's returned point",
-        f"* states reached by `simulate` (relaxation + steps to t = {max(r['t_end'] for r in results) - DT:.1f} s) "
+        f"* states reached by `Simulation` (relaxation + steps to t = {max(r['t_end'] for r in results) - DT:.1f} s) "
         f"in {prep_seconds:.0f} s"
         + ("".join(f"; its step at t = {t:.1f} s did not converge ({_clean(reason)})"
                    for t, reason in prep_unconverged)),

@@ -13,7 +13,7 @@ period end (the obstacle back at its start) it prints the obstacle force, the ra
 sqrt(a)/sqrt(a0), the bending and volume parts (pN nm), the y range of the free edges
 and the x range of the control points (nm).  A run without drift prints the same line
 at every period end.  ``--reparametrize`` runs simulation.remesh.Reparametrizer before
-every step.  ``--mu-mesh`` adds [effects.mesh] (an elastic gauge towards the initial
+every step ([solver] reparametrize = true).  ``--mu-mesh`` adds [effects.mesh] (an elastic gauge towards the initial
 parametrization, pN/nm) to the friction.  docs/hard-cases.md quotes its output.
 """
 from __future__ import annotations
@@ -23,16 +23,17 @@ import argparse
 import torch
 
 from torchmembrane.simulation.build import build
-from torchmembrane.simulation.loop import SolverSettings, simulate
-from torchmembrane.simulation.remesh import Reparametrizer
+from torchmembrane.simulation.loop import simulate
 from torchmembrane.simulation.scene import Scene
+from torchmembrane.simulation.sections import SolverConfig
 
 L = 400.0  # nm
-SETTINGS = SolverSettings(grad_tol=1e-4, contact_tol=1e-3, max_outer=30, max_inner=40)  # as in the test
+SETTINGS = SolverConfig(grad_tol=1e-4, fixed_point_tol=1e-3, max_outer=30, max_iter=40)  # as in the test
 
 
-def drift_scene(periods: int, amplitude: float, mu_mesh: float | None = None) -> Scene:
-    """The test's scene: velocity +-amplitude / (1/2 s), switching every half period; mesh regularity if given."""
+def drift_scene(periods: int, amplitude: float, mu_mesh: float | None = None, reparametrize: bool = False) -> Scene:
+    """The test's scene: velocity +-amplitude / (1/2 s), switching every half period, steps of 0.1 s without
+    event refinement, the solver config SETTINGS; mesh regularity if given, re-parametrization if asked."""
     speed = amplitude / 0.5
     motion = {"kind": "piecewise_velocity", "times": [0.5 * k for k in range(2 * periods)],
               "velocities": [[0.0, 0.0, speed if k % 2 == 0 else -speed] for k in range(2 * periods)]}
@@ -44,7 +45,9 @@ def drift_scene(periods: int, amplitude: float, mu_mesh: float | None = None) ->
     return Scene.from_dict({"name": "drift", "membrane": {"n1": 9, "n2": 9, "x_max": L, "q": 2,
                                                           "initial": {"shape": "flat", "L2": L}},
                             "effects": effects,
-                            "obstacles": [{"position": [L / 2, L / 2, -5.0], "tethered": False, "motion": motion}]})
+                            "obstacles": [{"position": [L / 2, L / 2, -5.0], "tethered": False, "motion": motion}],
+                            "time": {"t_end": float(periods), "dt": 0.1, "refine_events": False},
+                            "solver": {**SETTINGS.to_dict(), "reparametrize": reparametrize}})
 
 
 def main(argv=None) -> list[dict]:
@@ -56,12 +59,9 @@ def main(argv=None) -> list[dict]:
     args = parser.parse_args(argv)
     if args.periods < 1:
         parser.error(f"--periods must be >= 1, got {args.periods}")
-    run = build(drift_scene(args.periods, args.amplitude, args.mu_mesh))
-    with torch.no_grad():
-        reparametrizer = Reparametrizer(run.membrane()) if args.reparametrize else None
+    run = build(drift_scene(args.periods, args.amplitude, args.mu_mesh, args.reparametrize))
     lines = []
-    for rec in simulate(run.problem, run.motion, t_end=float(args.periods), dt=0.1, settings=SETTINGS,
-                        refine_events=False, reparametrizer=reparametrizer):
+    for rec in simulate(run):
         if rec.step % 10:
             continue
         with torch.no_grad():

@@ -19,7 +19,7 @@ from tqdm import tqdm
 
 from torchmembrane.io.checkpoint import save_checkpoint
 from torchmembrane.simulation.build import build
-from torchmembrane.simulation.loop import simulate
+from torchmembrane.simulation.loop import Simulation
 from torchmembrane.simulation.scene import load_scene
 
 ROOT = Path(__file__).resolve().parent
@@ -34,15 +34,14 @@ def main(argv=None):
     run = build(scene)
     args.out.mkdir(parents=True, exist_ok=True)
     writer = SummaryWriter(str(args.out / "tensorboard"))
-    steps = simulate(run.problem, run.motion, t_end=scene.time.t_end, dt=scene.time.dt, settings=run.settings)
-    for record in tqdm(steps, total=round(scene.time.t_end / scene.time.dt) + 1, desc=scene.name):
+    sim = Simulation(run)  # t_end, dt and the solver config from the scene
+    for record in tqdm(sim, total=round(scene.time.t_end / scene.time.dt) + 1, desc=scene.name):
         for name, value in record.parts.items():
             writer.add_scalar(f"energy/{name}", value, record.step)
         writer.add_scalar("solver/iterations", record.iterations, record.step)
         writer.add_scalar("force/obstacle", record.obstacle_forces[0], record.step)
         if record.step % scene.output.checkpoint_every == 0:
-            save_checkpoint(args.out / "checkpoints", record.step,
-                            {"membrane": run.membrane.state_dict(), "problem": run.problem.state_dict(), "step": record.step})
+            save_checkpoint(args.out / "checkpoints", record.step, {"state": sim.state().to_dict()})
         if not record.converged:
             tqdm.write(f"step {record.step}: {record.reason}")
     writer.close()

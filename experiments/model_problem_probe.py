@@ -51,8 +51,7 @@ def main(argv=None):
         data["effects"]["pull"] = {"mu_pull": args.mu_pull}
     run = build(Scene.from_dict(data))
     start = time.perf_counter()
-    for rec in simulate(run.problem, run.motion, t_end=args.t_end, dt=data["time"]["dt"], settings=run.settings,
-                        reparametrizer=run.reparametrizer):
+    for rec in simulate(run, t_end=args.t_end):  # the scene's dt, solver config and re-parametrization
         forces = ", ".join(f"{f:.2f}" for f in rec.obstacle_forces)
         print(f"t = {rec.time:.3f} s  converged {rec.converged}  outer {rec.outer_iterations}  L-BFGS {rec.iterations}  "
               f"|g| {rec.grad_norm:.1e} pN  sqrt(a)/sqrt(a0) in [{rec.min_area_ratio:.3f}, {rec.max_area_ratio:.3f}]  "

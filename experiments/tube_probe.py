@@ -119,8 +119,7 @@ def run_probe(n: int = 25, speed: float = 10.0, z_end: float = 400.0, frame: boo
     run = build(scene)
     echo(f"f0 = {F0:.3f} pN, R0 = {R0:.1f} nm")
     lines = []
-    for rec in simulate(run.problem, run.motion, t_end=scene.time.t_end, dt=1.0, settings=run.settings,
-                        refine_events=False, reparametrizer=run.reparametrizer):
+    for rec in simulate(run, refine_events=False):  # steps of the scene's dt = 1 s
         line = dict(step=rec.step, converged=rec.converged, z=rec.obstacle_positions[0][2],
                     force=rec.obstacle_forces[0], anchors=sum(rec.obstacle_forces[1:]),
                     min_ratio=rec.min_area_ratio, max_ratio=rec.max_area_ratio, reason=rec.reason,

@@ -1,9 +1,10 @@
 """benchmarks/run_all.py --quick: every benchmark runs and its table lands in the README."""
 import os
 
+import pytest
 
 
-
+@pytest.mark.slow  # about two minutes on two cores: CI runs it in the slow step
 def test_run_all_quick_writes_every_table(tmp_path, load_script):
     run_all = load_script("benchmarks/run_all.py")
     out = tmp_path / "README.md"

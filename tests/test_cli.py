@@ -129,12 +129,13 @@ def test_tensorboard_scalars_one_value_per_step(run_folder):
     acc = EventAccumulator(str(run_folder / "tensorboard"))
     acc.Reload()
     tags = set(acc.Tags()["scalars"])
-    for tag in ("energy/total", "energy/bending", "solver/iterations", "tethers/count"):
+    for tag in ("energy/total", "energy/bending", "solver/iterations", "obstacles/count", "events/count"):
         assert tag in tags, tag
         assert [e.step for e in acc.Scalars(tag)] == [0, 1, 2], tag
     assert [e.value for e in acc.Scalars("energy/total")] == pytest.approx([r["energy"] for r in records], rel=1e-6)
     assert [e.value for e in acc.Scalars("solver/iterations")] == [r["iterations"] for r in records]
-    assert [e.value for e in acc.Scalars("tethers/count")] == [0, 0, 0]
+    assert [e.value for e in acc.Scalars("obstacles/count")] == [1, 1, 1]
+    assert "tethers/count" not in tags  # the minimal scene has no tether effect, so nothing of it is logged
 
 
 def test_run_rejects_a_thread_count_below_one(tmp_path):

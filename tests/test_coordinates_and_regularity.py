@@ -345,7 +345,9 @@ def test_scene_obstacle_f_max_reaches_the_tether():
             "effects": {"bending": {"mu_bend": 82.0}, "tether": {"mu_tether": 1.0, "f_max": 2.0}},
             "obstacles": [{"position": [50.0, 50.0, 1.0]}, {"position": [20.0, 50.0, 1.0], "f_max": 6.0}]}
     run = build(Scene.from_dict(base))
-    assert run.problem.tether_term().limits.tolist() == [2.0, 6.0]
+    term = run.problem.energy.terms["tether"]
+    d = torch.zeros(2, dtype=torch.float64)
+    assert term.f_max_of(d, run.obstacles.f_max).tolist() == [2.0, 6.0]  # NaN in obstacles.f_max: the scene's
     base["obstacles"][1]["f_max"] = -1.0
     with pytest.raises(SceneError, match=r"obstacles\[1\]\.f_max"):
         Scene.from_dict(base)

@@ -60,7 +60,7 @@ def calls(monkeypatch):
 
 def exercise(problem, evaluations: int = 3):
     """What a solve does: reference, freeze, closures, the preconditioner. Returns the last (total, parts)."""
-    problem.set_friction_reference()
+    problem.start_solve()
     problem.freeze()
     for _ in range(evaluations):
         total, parts = problem.closure()
@@ -124,7 +124,7 @@ def test_parts_do_not_depend_on_the_other_terms():
     """At the initial shape each named part is the same whether or not another effect is on."""
     def parts_of(data):
         problem = build(Scene.from_dict(data)).problem
-        problem.set_friction_reference()
+        problem.start_solve()
         problem.freeze()
         with torch.no_grad():
             return problem()[1]
@@ -156,7 +156,7 @@ def test_no_second_derivatives_without_a_curvature_term():
     import torch as _torch
     _torch.testing.assert_close(geo.points, full.points)
     _torch.testing.assert_close(geo.normals, full.normals)
-    problem.set_friction_reference()
+    problem.start_solve()
     total, parts = problem()
     assert _torch.isfinite(total) and "bending" not in parts
 

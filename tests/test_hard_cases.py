@@ -5,7 +5,6 @@ docs/hard-cases.md says what it guards against.
 """
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import numpy as np
@@ -13,19 +12,20 @@ import pytest
 import torch
 
 from torchmembrane import distance
-from torchmembrane.energies import AreaGlobal, Bending, EnergyInputs
-from torchmembrane.energies.contact import Push, Tether
+from torchmembrane.energies import AreaGlobal, Bending, EnergyInputs, Push, Tether
 from torchmembrane.membrane import Membrane
 from torchmembrane.obstacles import Obstacles
 from torchmembrane.optim import PreconditionedLBFGS
 from torchmembrane.simulation.build import build
-from torchmembrane.simulation.loop import SolverSettings, simulate, solve
+from torchmembrane.simulation.loop import simulate
 from torchmembrane.simulation.problem import QuasistaticProblem
 from torchmembrane.simulation.scene import Scene
+from torchmembrane.simulation.sections import SolverConfig
+from torchmembrane.simulation.solver import solve
 
 L = 400.0  # nm, x_max = L2 of the small scenes
 MU_VOL = 1e-5  # pN/nm^2
-SETTINGS = SolverSettings(grad_tol=1e-4, contact_tol=1e-3, max_outer=30, max_inner=40)
+SETTINGS = SolverConfig(grad_tol=1e-4, fixed_point_tol=1e-3, max_outer=30, max_iter=40)
 
 
 def minimal_scene(mu_push: float = 1e3, obstacles=None, **effects) -> Scene:
@@ -43,7 +43,7 @@ def minimal_scene(mu_push: float = 1e3, obstacles=None, **effects) -> Scene:
 
 
 def relax(run, settings=SETTINGS):
-    optimizer = PreconditionedLBFGS([run.membrane.control_points], max_iter=settings.max_inner, grad_tol=1e-8)
+    optimizer = PreconditionedLBFGS([run.membrane.control_points], max_iter=settings.max_iter, grad_tol=1e-8)
     return solve(run.problem, optimizer, settings)
 
 
@@ -61,7 +61,7 @@ def _penetrations(mus):
         run = build(minimal_scene(mu_push=mu))
         # the inner solve stops at the tolerance, so a force balance to 1e-3 of the load needs
         # max |dE/dX| <= 1e-5 of the force scale (1.6e-5 pN per coordinate, 243 control points)
-        summary = relax(run, dataclasses.replace(SETTINGS, grad_tol=1e-5))
+        summary = relax(run, SETTINGS.model_copy(update={"grad_tol": 1e-5}))
         assert summary.converged, (mu, summary.reason)
         forces = run.problem.obstacle_forces()
         push, d = float(forces["push"][0]), float(forces["distance"][0])
@@ -143,7 +143,7 @@ def test_exact_distance_on_the_rear_edge_has_the_translation_gradient():
 # ---------------------------------------------------------------------- 3. optimizer faults on a membrane
 def _relaxing_problem():
     run = build(minimal_scene())
-    run.problem.set_friction_reference()
+    run.problem.start_solve()
     run.problem.freeze()
     run.problem.closure()
     return run
@@ -163,7 +163,8 @@ def test_nan_trial_points_on_a_membrane_are_never_accepted():
     start = float(run.problem()[0].detach())
     optimizer = PreconditionedLBFGS([x], max_iter=10)
     optimizer.set_preconditioner(run.problem.preconditioner())
-    res = optimizer.step(closure)
+    optimizer.step(closure)
+    res = optimizer.last_result
     assert math.isfinite(res.energy) and res.energy < start
     assert torch.isfinite(x).all() and float(x.detach()[..., 2].min()) >= accepted_floor
     assert float(run.problem()[0].detach()) == pytest.approx(res.energy, rel=1e-12)
@@ -195,9 +196,11 @@ def test_raising_closure_on_a_membrane_restores_an_accepted_point():
 def test_zero_gradient_on_a_flat_sheet_returns_at_once():
     membrane = Membrane(9, 9, L, L, q=2)
     area = float(membrane.area().detach())
-    problem = QuasistaticProblem(membrane, {"bending": Bending(82.0), "area": AreaGlobal(1e-3, area)})
+    problem = QuasistaticProblem.of(membrane, {"bending": {"mu_bend": 82.0}, "area": {"mu_area": 1e-3, "target": area}})
     start = membrane.control_points.detach().clone()
-    res = PreconditionedLBFGS([membrane.control_points]).step(problem.closure)
+    optimizer = PreconditionedLBFGS([membrane.control_points])
+    optimizer.step(problem.closure)
+    res = optimizer.last_result
     assert res.converged and res.iterations == 0 and res.evaluations == 1 and res.energy == 0.0
     assert torch.equal(membrane.control_points.detach(), start)
 
@@ -214,8 +217,8 @@ def test_no_obstacles_flat_sheet_is_a_minimum():
 def test_empty_obstacle_set_with_push_and_tether():
     membrane = Membrane(9, 9, L, L, q=2)
     obstacles = Obstacles(torch.zeros(0, 3, dtype=torch.float64))
-    problem = QuasistaticProblem(membrane, {"bending": Bending(82.0), "push": Push(1e3), "tether": Tether(1.0, 10.0)},
-                                 obstacles)
+    problem = QuasistaticProblem.of(membrane, {"bending": {"mu_bend": 82.0}, "push": {"mu_push": 1e3},
+                                               "tether": {"mu_tether": 1.0, "f_max": 10.0}}, obstacles)
     summary = solve(problem, PreconditionedLBFGS([membrane.control_points]), SETTINGS)
     assert summary.converged, summary.reason
     total, parts = problem()
@@ -232,7 +235,8 @@ def test_obstacles_far_from_the_membrane_exert_no_force():
     assert summary.converged and summary.iterations == 0, summary.reason  # the first freeze counts one outer pass
     assert torch.equal(run.membrane.control_points.detach(), start)
     forces = run.problem.obstacle_forces()
-    assert torch.count_nonzero(forces["push"]) == 0 and torch.count_nonzero(forces["tether"]) == 0
+    assert set(forces) == {"distance", "push"}  # no tether effect in this scene, so no tether forces
+    assert torch.count_nonzero(forces["push"]) == 0
     assert float(forces["distance"].min()) >= 1e4 - 1e-6
     _, parts = run.problem()
     assert float(parts["push"].detach()) == 0.0
@@ -246,11 +250,12 @@ def test_all_tethers_break_in_one_step_and_the_run_continues():
     tethered = [{"position": [x, y, 0.0], "tethered": True, "motion": moves}
                 for x, y in ((0.0, 200.0), (100.0, 120.0), (200.0, 280.0), (300.0, 200.0))]
     anchor = [{"position": [200.0, 200.0, 0.0], "tethered": False}]
-    scene = minimal_scene(obstacles=tethered + anchor, volume=None, tether={"mu_tether": 0.1, "f_max": 0.5})
-    run = build(scene)
     # without the tether continuation, which would carry the surface along with the 27 nm move
-    settings = dataclasses.replace(SETTINGS, predictor=False)
-    records = list(simulate(run.problem, run.motion, t_end=0.3, dt=0.1, settings=settings, refine_events=False))
+    scene = minimal_scene(obstacles=tethered + anchor, volume=None,
+                          tether={"mu_tether": 0.1, "f_max": 0.5, "predictor": False})
+    run = build(scene)
+    settings = SETTINGS
+    records = list(simulate(run, t_end=0.3, dt=0.1, settings=settings, refine_events=False))
     assert all(r.converged for r in records), [r.reason for r in records]
     assert all(math.isfinite(r.energy) and all(map(math.isfinite, r.parts.values())) for r in records)
     assert records[1].tethered == 4 and records[1].ruptures == []
@@ -289,7 +294,7 @@ def test_a_tether_breaks_inside_a_minimization():
 
     run.problem.distances = spy
     records = []
-    for rec in simulate(run.problem, run.motion, t_end=1.5, dt=0.1, settings=SETTINGS, refine_events=False):
+    for rec in simulate(run, t_end=1.5, dt=0.1, settings=SETTINGS, refine_events=False):
         records.append(rec)
     d_c = 0.5 / 0.1
     events = [(r.step, r.ruptures) for r in records if r.ruptures]
@@ -322,7 +327,7 @@ def oscillating_obstacle(periods: int, z0: float = 5.0, amplitude: float = 10.0)
 def period_ends(periods: int):
     """The long-run scene for ``periods`` 1 s periods in 0.1 s steps: all records, and those at t = 1, 2, ... s."""
     run = build(minimal_scene(obstacles=oscillating_obstacle(periods), **LONG_RUN_EFFECTS))
-    records = list(simulate(run.problem, run.motion, t_end=float(periods), dt=0.1, settings=SETTINGS,
+    records = list(simulate(run, t_end=float(periods), dt=0.1, settings=SETTINGS,
                             refine_events=False))
     return records, [r for r in records if r.step % 10 == 0 and r.step > 0]
 
@@ -356,6 +361,7 @@ def assert_no_drift(records, ends) -> str:
     return summary
 
 
+@pytest.mark.slow  # three periods of 10 steps: CI runs it in the slow step
 def test_long_run_scene_comes_back_after_three_periods():
     """The fast version of the thousand steps: 30 steps, the state at t = 1, 2, 3 s agrees."""
     records, ends = period_ends(3)
@@ -489,11 +495,13 @@ def test_nearly_degenerate_elements_give_finite_energies_and_a_safe_solver():
     membrane = _collapsed(1e-12)
     geo = membrane()
     assert float(geo.area_element.min().detach()) < 1e-12
-    problem = QuasistaticProblem(membrane, {"bending": Bending(82.0), "area": AreaGlobal(1e-3, L * L)})
+    problem = QuasistaticProblem.of(membrane, {"bending": {"mu_bend": 82.0}, "area": {"mu_area": 1e-3, "target": L * L}})
     total, parts = problem()
     assert math.isfinite(float(total.detach())) and float(parts["bending"].detach()) > 1e6  # H ~ 1 / sqrt(a)
     start = membrane.control_points.detach().clone()
-    res = PreconditionedLBFGS([membrane.control_points], max_iter=20).step(problem.closure)
+    optimizer = PreconditionedLBFGS([membrane.control_points], max_iter=20)
+    optimizer.step(problem.closure)
+    res = optimizer.last_result
     assert math.isfinite(res.energy) and res.energy <= res.energy_start
     assert torch.isfinite(membrane.control_points).all()
     if not res.converged and "line search failed" in res.reason:
@@ -504,8 +512,10 @@ def test_flat_collapsed_band_recovers():
     """A planar band with sqrt(a) ~ 1e-16 (rounding): H = 0 there, and the area penalty re-expands it."""
     membrane = _collapsed(0.0, bumps=False)
     assert float(membrane().area_element.min().detach()) < 1e-15
-    problem = QuasistaticProblem(membrane, {"bending": Bending(82.0), "area": AreaGlobal(1e-3, L * L)})
-    res = PreconditionedLBFGS([membrane.control_points], max_iter=50).step(problem.closure)
+    problem = QuasistaticProblem.of(membrane, {"bending": {"mu_bend": 82.0}, "area": {"mu_area": 1e-3, "target": L * L}})
+    optimizer = PreconditionedLBFGS([membrane.control_points], max_iter=50)
+    optimizer.step(problem.closure)
+    res = optimizer.last_result
     assert res.converged, res.reason
     assert float(membrane.area().detach()) == pytest.approx(L * L, rel=1e-6)
 
@@ -518,7 +528,7 @@ def test_exactly_degenerate_elements_raise_a_named_error():
     x[..., 1] = 0.0
     membrane = membrane.like(x)
     assert float(membrane().area_element.max().detach()) == 0.0
-    problem = QuasistaticProblem(membrane, {"bending": Bending(82.0), "area": AreaGlobal(1e-3, L * L)})
+    problem = QuasistaticProblem.of(membrane, {"bending": {"mu_bend": 82.0}, "area": {"mu_area": 1e-3, "target": L * L}})
     with pytest.raises(FloatingPointError, match="bending"):
         PreconditionedLBFGS([membrane.control_points]).step(problem.closure)
 
@@ -550,9 +560,8 @@ def test_thousands_of_obstacles_in_the_energy():
     pts[:50, 0] = 0.0
     tethered = torch.rand(m, generator=gen) < 0.7
     obstacles = Obstacles(pts, tethered)
-    tether = Tether(0.1, 10.0)
-    problem = QuasistaticProblem(membrane, {"bending": Bending(82.0), "push": Push(1e3), "tether": tether},
-                                 obstacles)
+    problem = QuasistaticProblem.of(membrane, {"bending": {"mu_bend": 82.0}, "push": {"mu_push": 1e3},
+                                               "tether": {"mu_tether": 0.1, "f_max": 10.0}}, obstacles)
     problem.freeze()
     total, parts = problem.closure()
     d = -pts[:, 2]  # flat sheet
@@ -563,4 +572,4 @@ def test_thousands_of_obstacles_in_the_energy():
     # net z force on the sheet equals the sum of obstacle forces (translation): dE/dz summed = sum of -F_i
     forces = problem.obstacle_forces()
     net = float(membrane.control_points.grad[..., 2].sum())
-    assert net == pytest.approx(float((forces["tether"] - forces["push"]).sum()), rel=1e-9)
+    assert net == pytest.approx(-float((forces["tether"] + forces["push"]).sum()), rel=1e-9)

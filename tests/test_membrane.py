@@ -108,6 +108,96 @@ def test_to_float32_follows_buffers():
     torch.testing.assert_close(geo.points.double(), ref.points, atol=1e-3, rtol=1e-5)
 
 
+
+# ---------------------------------------------------------------- the public basis
+@pytest.mark.parametrize("backend", ["element", "sparse"])
+def test_state_dict_holds_only_the_control_points(backend):
+    mem = perturbed_membrane(6, 5, amplitude=3.0, backend=backend)
+    state = mem.state_dict()
+    assert list(state) == ["control_points"]
+    assert torch.equal(state["control_points"], mem.control_points.detach())
+    # the basis is still there, as non-persistent buffers
+    names = {name for name, _ in mem.named_buffers()}
+    expected = {"basis.offset", "basis.index", "basis.phi", "basis.params", "basis.param_weights"}
+    assert expected <= names
+    assert ({"basis.matrix", "basis.matrix_t"} <= names) == (backend == "sparse")
+
+
+def test_paper_state_dict_loads_into_a_radon7_membrane():
+    paper = perturbed_membrane(6, 5, amplitude=3.0, seed=5, q=2, rule="paper")
+    radon = tm.Membrane(6, 5, 100.0, 100.0, q=2, rule="radon7")
+    assert radon.num_points != paper.num_points
+    radon.load_state_dict(paper.state_dict())  # strict
+    ref = tm.Membrane(6, 5, 100.0, 100.0, q=2, rule="radon7", control_points=paper.control_points)()
+    geo = radon()
+    assert len(geo) == radon.num_points == 7 * paper.num_points
+    for name in ("points", "normals", "weights", "mean_curvature"):
+        assert torch.equal(getattr(geo, name), getattr(ref, name)), name
+
+
+def test_legacy_state_dict_with_basis_buffers_still_loads():
+    mem = perturbed_membrane(6, 5, amplitude=3.0, seed=6, q=2)
+    state = dict(mem.state_dict())
+    state.update({"_phi": torch.zeros(3), "_index": torch.zeros(2), "_params": torch.zeros(1),
+                  "_param_weights": torch.zeros(1), "_offset": torch.zeros(1)})
+    other = tm.Membrane(6, 5, 100.0, 100.0, q=2, rule="radon7")
+    other.load_state_dict(state)
+    assert torch.equal(other.control_points, mem.control_points)
+    assert other.basis.phi.shape == (2, 6 * 7 * 4, 12)  # rebuilt for radon7, not the saved junk
+
+
+@pytest.mark.parametrize("backend", ["element", "sparse"])
+def test_to_float32_moves_the_basis(backend):
+    ref = perturbed_membrane(6, 5, amplitude=3.0, backend=backend)
+    phi64 = ref.basis.phi.clone()
+    mem = ref.to(torch.float32)
+    floating = [b for b in mem.basis.buffers() if b.is_floating_point()]
+    assert len(floating) == (6 if backend == "sparse" else 4)
+    assert all(b.dtype == torch.float32 for b in floating)
+    assert mem.basis.index.dtype == torch.int64
+    assert torch.equal(mem.basis.phi, phi64.float())
+    s = torch.tensor([[10.0, 20.0], [55.0, 100.0]], dtype=torch.float64)
+    points = mem.point_basis(s)
+    assert points.phi.dtype == points.params.dtype == torch.float32 and points.index.dtype == torch.int64
+    assert mem.evaluate(s).points.dtype == torch.float32
+    assert mem.boundary().points.dtype == torch.float32
+
+
+def test_evaluate_points_is_evaluate_bitwise():
+    mem = perturbed_membrane(7, 6, amplitude=4.0, seed=7, q=2)
+    rng = np.random.default_rng(1)
+    s = torch.tensor(rng.uniform(0, 1, size=(40, 2)) * [250.0, 100.0] - [75.0, 0.0])
+    s[:2, 1] = torch.tensor([0.0, 100.0])  # both ends of s2
+    points = mem.point_basis(s)
+    assert points.index.shape == (40, 12) and points.index.dtype == torch.int64
+    assert points.phi.shape == (6, 40, 12) and torch.equal(points.params, s) and len(points) == 40
+    weights = torch.linspace(0.5, 2.0, 40, dtype=torch.float64)
+    for w in (None, weights):
+        geo, ref = mem.evaluate_points(points, w), mem.evaluate(s, w)
+        for name in ("points", "r1", "r2", "r11", "r12", "r22", "normals", "weights", "mean_curvature"):
+            assert torch.equal(getattr(geo, name), getattr(ref, name)), name
+    # and against the quadrature product (a different arithmetic path, so only close)
+    quad = mem.point_basis(mem.basis.params)
+    torch.testing.assert_close(mem.basis.evaluate(mem.periodic_part(), quad), mem.derivatives(), rtol=0, atol=1e-11)
+    with pytest.raises(ValueError, match=r"s\[:, 1\] must lie"):
+        mem.point_basis(torch.tensor([[0.0, 101.0]], dtype=torch.float64))
+
+
+def test_public_derivatives_match_the_sparse_backend():
+    mem = perturbed_membrane(7, 6, amplitude=4.0, seed=8, q=3)
+    ref = tm.Membrane(7, 6, 100.0, 100.0, q=3, control_points=mem.control_points, backend="sparse")
+    d, d_ref = mem.derivatives(), ref.derivatives()
+    assert d.shape == (6, mem.num_points, 3)
+    assert (d - d_ref).abs().max() < 1e-12
+    first = mem.derivatives(second_order=False)
+    assert first.shape == (3, mem.num_points, 3) and torch.equal(first, d[:3])
+    assert (ref.derivatives(second_order=False) - first).abs().max() < 1e-12
+    assert torch.equal(mem.basis.derivatives(mem.periodic_part()), d)
+    # the product is the basis applied to Y: compare with the scipy matrix
+    y = mem.periodic_part().detach().numpy()
+    dense = torch.as_tensor(mem.sparse_matrix() @ y).reshape(6, -1, 3)
+    assert (d.detach() - dense).abs().max() < 1e-12
+
 def test_boundary_lines_of_the_flat_sheet():
     mem = tm.Membrane(9, 5, 1000.0, 400.0)
     line = mem.boundary()

@@ -59,9 +59,36 @@ def test_obstacles_follow_dtype_move_and_untether():
     assert obs.points[0, 0] == 0.0
     obs.untether(torch.tensor([True, False, False, False]))
     assert obs.tethered.tolist() == [False, True, False, True]
-    assert set(obs.state_dict()) == {"points", "tethered"}
+    assert set(obs.state_dict()) == {"points", "tethered", "ids", "f_max"}
     assert Obstacles([[1.0, 2.0, 3.0]]).points.dtype == torch.float64
     assert not Obstacles([[1.0, 2.0, 3.0]]).tethered.any()
+
+
+def test_obstacles_change_in_number_and_keep_their_labels():
+    obs = Obstacles(torch.zeros(2, 3), tethered=torch.tensor([True, False]), f_max=torch.tensor([float("nan"), 8.0]))
+    assert obs.ids.tolist() == [0, 1]
+    obs.append(torch.ones(2, 3), tethered=torch.tensor([False, True]))
+    assert len(obs) == 4 and obs.ids.tolist() == [0, 1, 2, 3] and obs.tethered.tolist() == [True, False, False, True]
+    assert torch.isnan(obs.f_max[[0, 2, 3]]).all() and obs.f_max[1] == 8.0
+    saved = obs.state()
+    keep = torch.tensor([False, True, False, True])
+    obs.replace(obs.points[keep], obs.tethered[keep], ids=obs.ids[keep], f_max=obs.f_max[keep])
+    assert obs.ids.tolist() == [1, 3] and obs.points.shape == (2, 3)
+    obs.append(torch.full((1, 3), 2.0))
+    assert obs.ids.tolist() == [1, 3, 4]  # a new label, never one in use
+    obs.load_state(saved)  # any M
+    assert obs.ids.tolist() == [0, 1, 2, 3] and torch.equal(obs.points, saved["points"])
+    with pytest.raises(ValueError, match=r"ids must have shape \(1,\)"):
+        obs.replace(torch.zeros(1, 3), ids=torch.tensor([0, 1]))
+
+
+def test_tether_takes_per_obstacle_rupture_forces_where_given():
+    term = Tether(mu_tether=1.0, f_max=2.0)
+    d = torch.tensor([1.5, 1.5, 3.0], dtype=torch.float64)
+    limits = torch.tensor([float("nan"), 1.0, 4.0], dtype=torch.float64)
+    assert term.f_max_of(d, limits).tolist() == [2.0, 1.0, 4.0]
+    assert term.ruptured(d, torch.ones(3, dtype=torch.bool), limits).tolist() == [False, True, False]
+    assert term.ruptured(d, torch.ones(3, dtype=torch.bool)).tolist() == [False, False, True]
 
 
 @pytest.mark.parametrize(
@@ -275,8 +302,8 @@ def test_edge_hold_hessian_block_is_exact():
     """The preconditioner adds 2 mu sum_k w0_k (phi_k phi_k^T) kron I, the exact Hessian (the term is quadratic)."""
     mem = perturbed_membrane(4, 4, amplitude=3.0, seed=6, q=2)
     term = EdgeHold(3.0, mem.boundary())
-    with_edges = QuasistaticProblem(mem, {"bending": Bending(1.0), "edges": term}).hessian().matrix
-    without = QuasistaticProblem(mem, {"bending": Bending(1.0)}).hessian().matrix
+    with_edges = QuasistaticProblem.of(mem, {"bending": {"mu_bend": 1.0}, "edges": {"mu_edge": 3.0}}).hessian().matrix
+    without = QuasistaticProblem.of(mem, {"bending": {"mu_bend": 1.0}}).hessian().matrix
     dense = (with_edges - without).toarray()
     x0 = mem.control_points.detach().clone()
 

@@ -45,7 +45,8 @@ def test_backtracking_never_accepts_non_finite_values():
 def test_rosenbrock_converges():
     x = torch.tensor([-1.2, 1.0, -0.5, 0.8], dtype=torch.float64, requires_grad=True)
     opt = PreconditionedLBFGS([x], max_iter=500, grad_tol_abs=1e-9, grad_tol=0)
-    res = opt.step(make_closure(rosenbrock, x))
+    opt.step(make_closure(rosenbrock, x))
+    res = opt.last_result
     assert res.converged, res.reason
     torch.testing.assert_close(x.detach(), torch.ones(4, dtype=torch.float64), atol=1e-6, rtol=0)
     assert res.energy < 1e-12 and res.energy_start > 1
@@ -59,7 +60,8 @@ def test_exact_preconditioner_solves_a_quadratic_in_one_iteration():
     x = torch.zeros(20, dtype=torch.float64, requires_grad=True)
     opt = PreconditionedLBFGS([x], grad_tol_abs=1e-10, grad_tol=0)
     opt.set_preconditioner(lambda v: torch.linalg.solve(a, v))
-    res = opt.step(make_closure(lambda x: 0.5 * x @ a @ x - b @ x, x))
+    opt.step(make_closure(lambda x: 0.5 * x @ a @ x - b @ x, x))
+    res = opt.last_result
     assert res.converged and res.iterations == 1
     torch.testing.assert_close(x.detach(), torch.linalg.solve(a, b))
 
@@ -74,7 +76,8 @@ def test_nan_trial_points_are_rejected():
 
     x = torch.zeros(3, dtype=torch.float64, requires_grad=True)
     opt = PreconditionedLBFGS([x], max_iter=50)
-    res = opt.step(make_closure(fn, x))
+    opt.step(make_closure(fn, x))
+    res = opt.last_result
     assert math.isfinite(res.energy)
     assert x.detach().abs().max() < 2.0  # never accepted a non-finite state
     assert res.energy < ((torch.zeros(3) - 3) ** 2).sum().item()
@@ -101,8 +104,11 @@ def test_a_raising_closure_restores_the_parameters():
 
 def test_zero_gradient_returns_at_once():
     x = torch.ones(4, dtype=torch.float64, requires_grad=True)
-    res = PreconditionedLBFGS([x]).step(make_closure(lambda x: ((x - 1.0) ** 2).sum(), x))
+    opt = PreconditionedLBFGS([x])
+    loss = opt.step(make_closure(lambda x: ((x - 1.0) ** 2).sum(), x))
+    res = opt.last_result
     assert res.converged and res.iterations == 0 and res.evaluations == 1
+    assert isinstance(loss, torch.Tensor) and float(loss) == res.energy == 0.0
 
 
 def test_failed_line_search_restores_and_says_why():
@@ -112,8 +118,11 @@ def test_failed_line_search_restores_and_says_why():
     def closure():
         x.grad = torch.tensor([1.0, 0.0], dtype=torch.float64)  # claims descent along -e1
         return (x.detach() ** 2).sum() + x.detach()[0].abs() * 10  # but -e1 increases it
-    res = PreconditionedLBFGS([x]).step(closure)
+    opt = PreconditionedLBFGS([x])
+    loss = opt.step(closure)
+    res = opt.last_result
     assert not res.converged and "line search failed" in res.reason
+    assert float(loss) == res.energy == res.energy_start == 0.0  # the restored point's loss
     torch.testing.assert_close(x.detach(), torch.zeros(2, dtype=torch.float64))
 
 
@@ -124,21 +133,74 @@ def test_non_finite_start_names_the_term():
         x.grad = torch.zeros(2, dtype=torch.float64)
         return torch.tensor(math.inf), {"bending": torch.tensor(1.0), "push": torch.tensor(math.inf)}
 
+    opt = PreconditionedLBFGS([x])
     with pytest.raises(FloatingPointError, match="push"):
-        PreconditionedLBFGS([x]).step(closure)
+        opt.step(closure)
+    assert opt.last_result is None
 
 
 def test_parts_change_and_state_dict():
     x = torch.tensor([-1.2, 1.0], dtype=torch.float64, requires_grad=True)
     opt = PreconditionedLBFGS([x], max_iter=5)
-    res = opt.step(make_closure(rosenbrock, x, parts=True))
+    loss = opt.step(make_closure(rosenbrock, x, parts=True))
+    res = opt.last_result
     assert not res.converged and "budget" in res.reason
+    assert float(loss) == res.energy
     assert res.parts_change["f"] == pytest.approx(res.energy - res.energy_start)
     state = opt.state_dict()
     assert len(state["state"][0]["s"]) == 5
     opt2 = PreconditionedLBFGS([x], max_iter=5)
     opt2.load_state_dict(state)
     assert len(opt2._memory["s"]) == 5
+
+
+def test_step_returns_the_final_loss_as_a_detached_tensor():
+    x = torch.tensor([-1.2, 1.0, -0.5, 0.8], dtype=torch.float64, requires_grad=True)
+    opt = PreconditionedLBFGS([x], max_iter=500, grad_tol_abs=1e-9, grad_tol=0)
+    loss = opt.step(make_closure(rosenbrock, x))
+    res = opt.last_result
+    assert isinstance(loss, torch.Tensor) and loss.dtype == torch.float64 and loss.grad_fn is None
+    assert res.converged and res.iterations > 1
+    assert loss.item() == res.energy  # bit-for-bit, not approximately
+    assert loss.item() == rosenbrock(x.detach()).item()  # the loss at the parameters left in place
+
+
+def test_grad_tol_abs_is_a_param_group_option():
+    x = torch.tensor([-1.2, 1.0], dtype=torch.float64, requires_grad=True)
+    opt = PreconditionedLBFGS([x], max_iter=500, grad_tol=0)
+    opt.param_groups[0]["grad_tol_abs"] = 1e-3
+    opt.step(make_closure(rosenbrock, x))
+    loose = opt.last_result
+    opt.param_groups[0]["grad_tol_abs"] = 1e-10
+    opt.step(make_closure(rosenbrock, x))
+    assert loose.converged and loose.reason == "gradient below 0.001" and loose.grad_norm <= 1e-3
+    assert opt.last_result.converged and opt.last_result.grad_norm <= 1e-10
+
+
+@pytest.mark.parametrize("make_optimizer", [
+    lambda p: PreconditionedLBFGS(p, grad_tol_abs=1e-10, grad_tol=0),
+    lambda p: torch.optim.LBFGS(p, max_iter=100, line_search_fn="strong_wolfe", tolerance_grad=1e-10,
+                               tolerance_change=0.0),
+], ids=["PreconditionedLBFGS", "torch.optim.LBFGS"])
+def test_swappable_with_torch_lbfgs(make_optimizer):
+    """The same calling code drives both optimizers to the minimum of a quadratic."""
+    a = torch.tensor([[3.0, 1.0], [1.0, 2.0]], dtype=torch.float64)
+    b = torch.tensor([1.0, -1.0], dtype=torch.float64)
+    x = torch.zeros(2, dtype=torch.float64, requires_grad=True)
+    opt = make_optimizer([x])
+
+    def closure():
+        opt.zero_grad()
+        loss = 0.5 * x @ a @ x - b @ x
+        loss.backward()
+        return loss
+
+    loss = opt.step(closure)  # ours: the final loss; torch.optim.LBFGS: the loss of its first evaluation
+    x_star = torch.linalg.solve(a, b)
+    assert isinstance(loss, torch.Tensor) and loss.shape == ()
+    torch.testing.assert_close(x.detach(), x_star, atol=1e-8, rtol=0)
+    with torch.no_grad():
+        assert float(0.5 * x @ a @ x - b @ x) == pytest.approx(-0.5 * float(b @ x_star), rel=1e-12)
 
 
 @pytest.mark.parametrize("kwargs, match", [(dict(history=0), "history"), (dict(max_iter=1.5), "max_iter"),

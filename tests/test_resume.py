@@ -49,21 +49,36 @@ def _newest_committed_step(folder: Path) -> int:
     return max((step for step, _ in _committed(folder)), default=0)
 
 
-@pytest.mark.slow
-def test_sigkill_then_resume_repeats_the_uninterrupted_run_bitwise(tmp_path):
-    scene = small_scene_toml(tmp_path, t_end=1.0)
-    a, b = tmp_path / "A", tmp_path / "B"
+def assert_same(a, b, where: str = "") -> None:
+    """Nested dicts, lists and tensors equal bitwise (dtype and shape included; NaN equals NaN)."""
+    if isinstance(a, dict):
+        assert a.keys() == b.keys(), where
+        for key in a:
+            assert_same(a[key], b[key], f"{where}.{key}")
+    elif isinstance(a, (list, tuple)):
+        assert len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b)):
+            assert_same(x, y, f"{where}[{i}]")
+    elif isinstance(a, torch.Tensor):  # bitwise, NaN (an obstacle with the scene-wide F_max) equal to NaN
+        assert a.dtype == b.dtype and a.shape == b.shape, where
+        torch.testing.assert_close(a, b, rtol=0.0, atol=0.0, equal_nan=True, msg=where)
+    else:
+        assert a == b, where
+
+
+def kill_and_resume(scene: Path, a: Path, b: Path, seed: int = 20261216) -> None:
+    """Run ``scene`` into ``a``; run it into ``b``, SIGKILL it mid-run, resume it; assert both folders agree bitwise.
+
+    The kill comes after a seeded step k at a seeded moment within the next step: mid-step, mid-write
+    or between the two renames.  k leaves at least two steps to go, so the kill lands before the run ends.
+    """
     done = _run(scene, a)
     assert done.returncode == 0, done.stderr
     n_steps = len(read_records(a))
     # the wall time of one step, from the commit times of the checkpoints run A kept
     stamps = sorted(checksum.stat().st_mtime for _, checksum in _committed(a))
     step_time = min(later - earlier for earlier, later in zip(stamps, stamps[1:]))
-
-    # Kill after a seeded step k at a seeded moment within the next step: mid-step, mid-write or between
-    # the two renames. k leaves at least two steps to go, so the kill lands before the run ends (the
-    # old version slept up to 2 s after the first commit and sometimes killed a run that had finished).
-    rng = random.Random(20261216)
+    rng = random.Random(seed)
     k = rng.randint(1, n_steps - 3)
     delay = rng.uniform(0.0, step_time)
     proc = subprocess.Popen([*CLI, "run", str(scene), "--out", str(b), "--no-progress"],
@@ -87,24 +102,20 @@ def test_sigkill_then_resume_repeats_the_uninterrupted_run_bitwise(tmp_path):
 
     resumed = _run(scene, b, "--resume")
     assert resumed.returncode == 0, resumed.stderr
-
-    final_a = torch.load(a / "final_state.pt")
-    final_b = torch.load(b / "final_state.pt")
-    assert torch.equal(final_a["membrane"]["control_points"], final_b["membrane"]["control_points"])
-    assert final_a["step"] == final_b["step"] and final_a["time"] == final_b["time"]
-    for key, value in final_a["problem"].items():
-        assert torch.equal(value, final_b["problem"][key]), key
-
-    traj_a, traj_b = torch.load(a / "trajectory.pt"), torch.load(b / "trajectory.pt")
-    assert traj_a.keys() == traj_b.keys()
-    for key in traj_a:
-        assert torch.equal(traj_a[key], traj_b[key]), key
+    # the whole simulation state: control points, obstacles (any number), processes, generator, step, time
+    assert_same(torch.load(a / "final_state.pt"), torch.load(b / "final_state.pt"), "final_state")
+    assert_same(torch.load(a / "trajectory.pt"), torch.load(b / "trajectory.pt"), "trajectory")
 
     def strip(records):
         return [{k: v for k, v in r.items() if k != "wall_time"} for r in records]
 
     # every field of every step record, the area ratios against the initial shape included
     assert strip(read_records(a)) == strip(read_records(b))
+
+
+@pytest.mark.slow
+def test_sigkill_then_resume_repeats_the_uninterrupted_run_bitwise(tmp_path):
+    kill_and_resume(small_scene_toml(tmp_path, t_end=1.0), tmp_path / "A", tmp_path / "B")
 
 
 def test_truncated_newest_checkpoint_warns_and_falls_back(tmp_path):

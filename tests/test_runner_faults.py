@@ -9,6 +9,7 @@ import torch
 from torchmembrane.energies import bending as bending_module
 from torchmembrane.io.checkpoint import load_latest_checkpoint
 from torchmembrane.io.render import read_records
+from torchmembrane.io.trajectory import read_trajectory
 from torchmembrane.simulation.runner import run_scene
 from torchmembrane.simulation.scene import load_scene
 
@@ -36,7 +37,7 @@ def test_nan_energy_stops_the_run_and_keeps_the_last_good_state(tmp_path, monkey
     found = load_latest_checkpoint(out / "checkpoints")
     assert found is not None
     _, state = found
-    assert state["step"] == records[-1]["step"]
-    x = state["membrane"]["control_points"]
+    assert state["state"]["step"] == records[-1]["step"]
+    x = state["state"]["control_points"]
     assert torch.isfinite(x).all()
-    assert torch.equal(x, state["trajectory"]["control_points"][-1].to(x))  # the last recorded shape
+    assert torch.equal(x, read_trajectory(out)["control_points"][-1].to(x))  # the last recorded shape

@@ -5,7 +5,6 @@ line of the offending key and its dotted field path.
 """
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 from pathlib import Path
@@ -13,9 +12,11 @@ from pathlib import Path
 import pytest
 import torch
 
+import pydantic
+
+from torchmembrane.effects.bending import BendingConfig
 from torchmembrane.simulation.build import build
 from torchmembrane.simulation.scene import (
-    BendingConfig,
     Motion,
     ObstacleConfig,
     Scene,
@@ -146,7 +147,7 @@ def test_dict_round_trip():
         "effects": {
             "bending": {"mu_bend": 82.0}, "area": {"mu_area": 1e-3}, "tension": {"sigma": 0.02},
             "area_local": {"mu_area_local": 1e-3, "alpha": 0.5, "beta": 2.0}, "push": {"mu_push": 1e3},
-            "tether": {"mu_tether": 1.0, "f_max": 10.0}, "pull": {"mu_pull": 0.01}, "volume": {"mu_vol": 1e-4},
+            "tether": {"mu_tether": 1.0, "f_max": 10.0, "predictor": False}, "pull": {"mu_pull": 0.01}, "volume": {"mu_vol": 1e-4},
             "rear": {"mu_rear": 100.0, "direction": [0.0, 0.6, 0.8]}, "edges": {"mu_edge": 100.0},
             "tangential": {"mu_tan": 1e-2},
             "leading_edge": {"mu_le_bend": 1e5, "width": 20.0},
@@ -157,7 +158,7 @@ def test_dict_round_trip():
              "motion": {"kind": "piecewise_velocity", "times": [0.0, 0.5], "velocities": [[1.0, 0.0, 0.0], [0.0, 2.0, 0.0]]}},
         ],
         "time": {"t_end": 1.0, "dt": 0.05, "refine_events": False},
-        "solver": {"max_iter": 50, "grad_tol": 1e-5, "energy_tol": 0.0, "history": 5, "max_outer": 3,
+        "solver": {"max_iter": 50, "grad_tol": 1e-5, "history": 5, "max_outer": 3,
                    "fixed_point_tol": 1e-2, "coordinates": "normal", "reparametrize": True,
                    "reparametrize_target": "area", "reparametrize_iter": 50, "reparametrize_fidelity": 1e3},
         "output": {"checkpoint_every": 1, "mesh_every": 2, "tensorboard": False, "figures": False},
@@ -182,23 +183,31 @@ def test_defaults_are_filled_in_and_stable():
 
 def test_configs_are_frozen_and_validate_when_built_directly():
     scene = load_scene(SCENES / "minimal.toml")
-    with pytest.raises(dataclasses.FrozenInstanceError):
+    with pytest.raises(pydantic.ValidationError, match="frozen"):
         scene.name = "other"
-    with pytest.raises(SceneError, match=r"^mu_bend: must be > 0, got 0$"):
+    with pytest.raises(AttributeError, match="immutable"):
+        scene.effects.bending = None
+    # built directly, a config raises pydantic's own error, which names the field
+    with pytest.raises(pydantic.ValidationError, match=r"mu_bend\n  Input should be greater than 0"):
         BendingConfig(mu_bend=0.0)
-    with pytest.raises(SceneError, match=r"^position\[1\]: must be a number"):
+    with pytest.raises(pydantic.ValidationError, match=r"position\.1\n  Input should be a valid number"):
         ObstacleConfig(position=(0.0, "1", 0.0))
+    # from a dict (as a scene file is read), the error is a SceneError in our words
+    with pytest.raises(SceneError, match=r"^mu_bend: must be > 0, got 0$"):
+        BendingConfig.from_dict({"mu_bend": 0.0})
+    with pytest.raises(SceneError, match=r"^position\[1\]: must be a number, got str '1'$"):
+        ObstacleConfig.from_dict({"position": [0.0, "1", 0.0]})
 
 
 def test_motion_is_integrated_exactly():
-    motion = Motion("piecewise_velocity", times=(0.0, 1.0), velocities=((0.0, 100.0, 0.0), (0.0, -100.0, 0.0)))
+    motion = Motion(kind="piecewise_velocity", times=(0.0, 1.0), velocities=((0.0, 100.0, 0.0), (0.0, -100.0, 0.0)))
     start = (200.0, 0.0, 0.0)
     assert motion.position_at(0.0, start) == (200.0, 0.0, 0.0)
     assert motion.position_at(0.5, start) == (200.0, 50.0, 0.0)
     assert motion.position_at(1.0, start) == (200.0, 100.0, 0.0)
     assert motion.position_at(2.5, start) == (200.0, -50.0, 0.0)
     assert motion.velocity_at(0.999) == (0.0, 100.0, 0.0) and motion.velocity_at(1.0) == (0.0, -100.0, 0.0)
-    late = Motion("piecewise_velocity", times=(0.5,), velocities=((2.0, 0.0, 0.0),))
+    late = Motion(kind="piecewise_velocity", times=(0.5,), velocities=((2.0, 0.0, 0.0),))
     assert late.displacement(0.25) == (0.0, 0.0, 0.0) and late.velocity_at(0.25) == (0.0, 0.0, 0.0)
     assert late.displacement(1.5) == (2.0, 0.0, 0.0)
     assert Motion().position_at(10.0, start) == start

@@ -31,7 +31,7 @@ def _describe(scene_path: str) -> int:
           f"({sum(o.tethered for o in scene.obstacles)} tethered)")
     print(f"  inputs computed: {', '.join(sorted(problem.requires)) or 'geometry only'}")
     with torch.no_grad():
-        problem.set_friction_reference()
+        problem.start_solve()
         problem.freeze()
         start = time.perf_counter()
         geo = mem()

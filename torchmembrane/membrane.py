@@ -1,14 +1,15 @@
 """The box-spline membrane as an ``nn.Module``.
 
 The parameter is the (n1 - 1, n2 + 2, 3) array of free control points X (nm);
-``forward()`` maps it through fixed basis matrices to a :class:`Geometry` at the
-quadrature points.  Nothing derived from X is cached between calls.
+``forward()`` maps it through the fixed :class:`~torchmembrane.geometry.basis.Basis`
+(``membrane.basis``) to a :class:`Geometry` at the quadrature points.  Nothing derived
+from X is cached between calls, and the state dict holds X only: the basis is derived
+from the grid and rule and rebuilt by the constructor.
 """
 from __future__ import annotations
 
 import dataclasses
 import math
-import warnings
 from typing import Callable
 
 import numpy as np
@@ -19,11 +20,13 @@ from torch import nn
 
 from . import _checks
 from . import distance as _distance
-from .geometry.basis import ControlGrid, element_basis, point_basis, sparse_basis
+from .geometry.basis import BACKENDS, Basis, ControlGrid, PointBasis, element_basis, sparse_basis
 from .geometry.quadrature import RULES, Quadrature, make_rule
 from .geometry.surface import Geometry, geometry_from_derivatives
 
-BACKENDS = ("element", "sparse")
+#: buffers that state dicts saved before the basis became non-persistent still carry;
+#: they are derived from the grid and rule, so loading skips them
+_LEGACY_BUFFERS = ("_offset", "_index", "_phi", "_params", "_param_weights", "_matrix", "_matrix_t")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,33 +53,6 @@ class LineSamples:
     @property
     def weights(self) -> torch.Tensor:
         return self.geometry.weights
-
-
-class _SparseProduct(torch.autograd.Function):
-    """y -> B y with a transpose stored once, so backward builds nothing."""
-
-    @staticmethod
-    def forward(ctx, matrix, matrix_t, y):
-        ctx.matrix_t = matrix_t
-        return matrix @ y
-
-    @staticmethod
-    def backward(ctx, grad):
-        return None, None, ctx.matrix_t @ grad.contiguous()
-
-
-def _to_torch_csr(mat: scipy.sparse.spmatrix, dtype, device) -> torch.Tensor:
-    mat = mat.tocsr()
-    mat.sort_indices()
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta")
-        return torch.sparse_csr_tensor(
-            torch.as_tensor(mat.indptr, dtype=torch.int64),
-            torch.as_tensor(mat.indices, dtype=torch.int64),
-            torch.as_tensor(mat.data),
-            size=mat.shape,
-            check_invariants=True,
-        ).to(device=device, dtype=dtype)
 
 
 class Membrane(nn.Module):
@@ -132,26 +108,15 @@ class Membrane(nn.Module):
                 )
             control_points = control_points.detach().to(dtype=dtype).clone()
         self.control_points = nn.Parameter(control_points)
-        dev = self.control_points.device
-        basis = element_basis(self.grid, self.rule)
-        self.register_buffer("_offset", torch.as_tensor(self.grid.offset(), dtype=dtype, device=dev))
-        # (2, 12, E_c): gather layout so that the product is one batched matmul
-        self.register_buffer("_index", torch.as_tensor(basis.index.transpose(0, 2, 1).copy(), device=dev))
-        p = basis.phi.shape[2]
-        self.register_buffer("_phi", torch.as_tensor(basis.phi.reshape(2, 6 * p, 12), dtype=dtype, device=dev))
-        self.register_buffer("_params", torch.as_tensor(basis.params, dtype=dtype, device=dev))
-        self.register_buffer("_param_weights", torch.as_tensor(basis.param_weights, dtype=dtype, device=dev))
+        #: the fixed basis (non-persistent buffers: follows .to(), in no state dict)
+        self.basis = Basis(self.grid, self.rule, dtype=dtype, device=self.control_points.device, backend=backend)
         self._line_cache: dict = {}
-        if backend == "sparse":
-            matrix = self.sparse_matrix()
-            self.register_buffer("_matrix", _to_torch_csr(matrix, dtype, dev))
-            self.register_buffer("_matrix_t", _to_torch_csr(matrix.T, dtype, dev))
 
     # ------------------------------------------------------------------ basics
     @property
     def num_points(self) -> int:
         """N, the number of quadrature points."""
-        return self._params.shape[0]
+        return self.basis.num_points
 
     def extra_repr(self) -> str:
         g = self.grid
@@ -168,7 +133,12 @@ class Membrane(nn.Module):
 
     def periodic_part(self) -> torch.Tensor:
         """(C, 3) the periodic coefficients Y = X - (j1 h1, 0, 0), flattened."""
-        return (self.control_points - self._offset).reshape(-1, 3)
+        return self.basis.periodic_part(self.control_points)
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        for name in _LEGACY_BUFFERS:  # derived from grid and rule: rebuilt, never loaded
+            state_dict.pop(prefix + name, None)
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def sparse_matrix(self) -> scipy.sparse.csr_matrix:
         """The stacked (6 N, C) basis matrix (value, d1, d2, d11, d12, d22 blocks), float64.
@@ -180,21 +150,13 @@ class Membrane(nn.Module):
         return sparse_basis(element_basis(self.grid, self.rule), self.grid.num_control)
 
     # ------------------------------------------------------------------ forward
-    def _derivatives(self, second_order: bool = True) -> torch.Tensor:
+    def derivatives(self, second_order: bool = True) -> torch.Tensor:
         """(6, N, 3) periodic part D of r and its derivatives at the quadrature points.
 
         With ``second_order=False`` only (3, N, 3): r, r_1, r_2 (half the products).
+        r itself is (s1, 0, 0) + D[0] and r_1 = e_x + D[1] (see :meth:`geometry_from_periodic`).
         """
-        y = self.periodic_part()
-        n = self.num_points
-        k = 6 if second_order else 3
-        if self.backend == "sparse":
-            return _SparseProduct.apply(self._matrix, self._matrix_t, y).reshape(6, n, 3)[:k]
-        e = self._index.shape[2]
-        p = self._phi.shape[1] // 6
-        g = y[self._index].reshape(2, 12, 3 * e)  # (2, 12, 3 E_c)
-        out = torch.matmul(self._phi[:, : k * p], g)  # (2, k P, 3 E_c)
-        return out.reshape(2, k, -1, e, 3).transpose(0, 1).reshape(k, n, 3)
+        return self.basis.derivatives(self.periodic_part(), second_order)
 
     def _with_affine(self, derivs: torch.Tensor, s1: torch.Tensor):
         """Add (s1, 0, 0) to r and e_x to r_1: the six (or three) (M, 3) tensors."""
@@ -210,7 +172,7 @@ class Membrane(nn.Module):
         ``second_order=False`` skips the second derivatives and everything built on them
         (second form, curvatures: None) for terms that need positions and normals only.
         """
-        return self.geometry_from_periodic(self._derivatives(second_order))
+        return self.geometry_from_periodic(self.derivatives(second_order))
 
     def geometry_from_periodic(self, derivs: torch.Tensor) -> Geometry:
         """Geometry at the quadrature points from the periodic part D (6, N, 3) of r and its derivatives.
@@ -218,13 +180,22 @@ class Membrane(nn.Module):
         ``forward()`` is ``geometry_from_periodic(D)`` with D from the basis products; the
         solver's preconditioner differentiates the local energy terms with respect to D.
         """
-        derivs = self._with_affine(derivs, self._params[:, 0])
-        return geometry_from_derivatives(derivs, self._params, self._param_weights)
+        derivs = self._with_affine(derivs, self.basis.params[:, 0])
+        return geometry_from_derivatives(derivs, self.basis.params, self.basis.param_weights)
 
     def evaluate(self, s: torch.Tensor | np.ndarray, param_weights: torch.Tensor | None = None) -> Geometry:
         """Geometry at arbitrary parameter points s (M, 2); s1 may lie outside [0, L1).
 
         ``param_weights`` (M,) default to ones, so ``weights`` is then the area element.
+        The same as ``evaluate_points(point_basis(s), param_weights)``.
+        """
+        return self.evaluate_points(self.point_basis(s), param_weights)
+
+    def point_basis(self, s: torch.Tensor | np.ndarray) -> PointBasis:
+        """The basis at parameter points s (M, 2) in the membrane's dtype and device.
+
+        s1 may lie outside [0, L1) (it is wrapped); s2 must lie in [0, L2].  Build it
+        once for points that stay fixed while X changes, then :meth:`evaluate_points`.
         """
         s_np = np.asarray(torch.as_tensor(s).detach().cpu(), dtype=np.float64)
         if s_np.ndim != 2 or s_np.shape[1] != 2:
@@ -233,17 +204,15 @@ class Membrane(nn.Module):
             raise ValueError("s contains NaN or infinite values")
         if (s_np[:, 1] < -1e-9 * self.grid.L2).any() or (s_np[:, 1] > self.grid.L2 * (1 + 1e-9)).any():
             raise ValueError(f"s[:, 1] must lie in [0, L2] = [0, {self.grid.L2}]")
-        index, phi = point_basis(self.grid, s_np)
-        return self._evaluate_basis(
-            torch.as_tensor(index, device=self._index.device),
-            torch.as_tensor(phi, dtype=self._phi.dtype, device=self._phi.device),
-            torch.as_tensor(s_np, dtype=self._phi.dtype, device=self._phi.device),
-            param_weights,
-        )
+        return self.basis.at(s_np)
 
-    def _evaluate_basis(self, index, phi, s, param_weights=None) -> Geometry:
-        y = self.periodic_part()
-        derivs = torch.einsum("dmk,mkc->dmc", phi, y[index])  # (6, M, 3)
+    def evaluate_points(self, points: PointBasis, param_weights: torch.Tensor | None = None) -> Geometry:
+        """Differentiable Geometry at the M points of ``points`` (from :meth:`point_basis`).
+
+        ``param_weights`` (M,) default to ones, so ``weights`` is then the area element.
+        """
+        derivs = self.basis.evaluate(self.periodic_part(), points)  # (6, M, 3)
+        s = points.params
         if param_weights is None:
             param_weights = torch.ones_like(s[:, 0])
         return geometry_from_derivatives(self._with_affine(derivs, s[:, 0]), s, param_weights)
@@ -264,25 +233,22 @@ class Membrane(nn.Module):
     def _lines(self, values, signs, points_per_cell) -> LineSamples:
         if not isinstance(points_per_cell, int) or points_per_cell < 1:
             raise ValueError(f"points_per_cell must be an integer >= 1, got {points_per_cell!r}")
-        key = (values, signs, points_per_cell, self._phi.device, self._phi.dtype)
+        key = (values, signs, points_per_cell, self.basis.phi.device, self.basis.phi.dtype)
         if key not in self._line_cache:
             t, w = np.polynomial.legendre.leggauss(points_per_cell)
             h1 = self.grid.h1
             s1 = ((np.arange(self.grid.n1 - 1)[:, None] + (t[None, :] + 1) / 2) * h1).reshape(-1)
             w1 = np.tile(w * h1 / 2, self.grid.n1 - 1)
             s = np.concatenate([np.stack([s1, np.full_like(s1, v)], -1) for v in values])
-            index, phi = point_basis(self.grid, s)
             sgn = np.concatenate([np.full_like(s1, g) for g in signs])
-            to = dict(dtype=self._phi.dtype, device=self._phi.device)
+            to = dict(dtype=self.basis.phi.dtype, device=self.basis.phi.device)
             self._line_cache[key] = (
-                torch.as_tensor(index, device=self._index.device),
-                torch.as_tensor(phi, **to),
-                torch.as_tensor(s, **to),
+                self.basis.at(s),
                 torch.as_tensor(np.tile(w1, len(values)), **to),
                 torch.as_tensor(sgn, **to),
             )
-        index, phi, s, w1, sgn = self._line_cache[key]
-        geo = self._evaluate_basis(index, phi, s)
+        points, w1, sgn = self._line_cache[key]
+        geo = self.evaluate_points(points)
         speed = torch.linalg.vector_norm(geo.r1, dim=-1)
         tangent = geo.r1 / speed[:, None]
         along = geo.r2 - (geo.r2 * tangent).sum(-1, keepdim=True) * tangent

@@ -11,8 +11,9 @@ class Monitor:
 
     Scalars: ``energy/<term>`` and ``energy/total`` (pN nm), ``solver/iterations``,
     ``solver/line_search_steps``, ``solver/evaluations``, ``solver/outer_iterations``,
-    ``solver/grad_norm`` (pN), ``tethers/count``, ``membrane/area`` (nm^2),
-    ``membrane/min_area_ratio``, ``membrane/max_area_ratio``, ``time/wall`` (s).
+    ``solver/grad_norm`` (pN), ``obstacles/count``, ``events/count``, ``membrane/area`` (nm^2),
+    ``membrane/min_area_ratio``, ``membrane/max_area_ratio``, ``time/wall`` (s), ``time/simulated``
+    (s), and the effects' own (the tether's ``tethers/count``), passed as ``extra``.
     The global step is the record's step number.
     """
 
@@ -21,14 +22,18 @@ class Monitor:
 
         self.writer = SummaryWriter(log_dir=str(directory), purge_step=purge_step)
 
-    def log(self, record) -> None:
+    def log(self, record, extra: dict | None = None) -> None:
+        """The scalars of a StepRecord, and ``extra`` (tag -> value)."""
         w, s = self.writer, record.step
         for name, value in record.parts.items():
             w.add_scalar(f"energy/{name}", value, s)
         w.add_scalar("energy/total", record.energy, s)
         for name in ("iterations", "line_search_steps", "evaluations", "outer_iterations", "grad_norm"):
             w.add_scalar(f"solver/{name}", getattr(record, name), s)
-        w.add_scalar("tethers/count", record.tethered, s)
+        w.add_scalar("obstacles/count", len(record.obstacle_positions), s)
+        w.add_scalar("events/count", len(record.events), s)
+        for tag, value in (extra or {}).items():
+            w.add_scalar(tag, value, s)
         w.add_scalar("membrane/area", record.area, s)
         w.add_scalar("membrane/min_area_ratio", record.min_area_ratio, s)
         w.add_scalar("membrane/max_area_ratio", record.max_area_ratio, s)

@@ -32,6 +32,7 @@ class EnergyInputs:
         tethered: (M,) bool mask of tethered obstacles, with ``distances``.
         frozen_geometry: Geometry of the frozen shape M* (no gradient), for ``"frozen_geometry"``.
         frozen_boundary: LineSamples of the rear boundary of M* (no gradient), for ``"frozen_boundary"``.
+        obstacles: the Obstacles (per-obstacle data such as ``f_max``), with ``distances``.
         extra: further named inputs of terms added later (for example a leading-edge line).
     """
 
@@ -41,6 +42,7 @@ class EnergyInputs:
     tethered: torch.Tensor | None = None
     frozen_geometry: Geometry | None = None
     frozen_boundary: Any = None
+    obstacles: Any = None
     extra: dict = dataclasses.field(default_factory=dict)
 
 

@@ -103,22 +103,32 @@ class Tether(nn.Module):
         """d_c = F_max / k in nm for the scene-wide F_max, where the spring force reaches it."""
         return self.f_max / self.mu_tether
 
-    def f_max_of(self, distances: torch.Tensor) -> torch.Tensor:
-        """F_max (M,) in pN of each obstacle: ``limits`` where given, else ``f_max``."""
+    def f_max_of(self, distances: torch.Tensor, limits: torch.Tensor | None = None) -> torch.Tensor:
+        """F_max (M,) in pN of each obstacle.
+
+        ``limits`` (M,), e.g. ``Obstacles.f_max``, gives per-obstacle values, NaN where the
+        scene-wide ``f_max`` holds; without it the ``limits`` buffer, else ``f_max``.
+        """
+        if limits is not None:
+            if limits.shape != distances.shape:
+                raise ValueError(f"Tether got limits for {limits.numel()} obstacles but {distances.numel()} distances")
+            limits = limits.to(distances)
+            return torch.where(torch.isnan(limits), torch.full_like(distances, self.f_max), limits)
         if self.limits.numel():
             if self.limits.shape != distances.shape:
                 raise ValueError(f"Tether has limits for {self.limits.numel()} obstacles but got {distances.numel()}")
             return self.limits.to(distances)
         return torch.full_like(distances, self.f_max)
 
-    def breaking_distances(self, distances: torch.Tensor) -> torch.Tensor:
-        """d_c (M,) in nm of each obstacle."""
-        return self.f_max_of(distances) / self.mu_tether
+    def breaking_distances(self, distances: torch.Tensor, limits: torch.Tensor | None = None) -> torch.Tensor:
+        """d_c (M,) in nm of each obstacle (``limits`` as in :meth:`f_max_of`)."""
+        return self.f_max_of(distances, limits) / self.mu_tether
 
     def forward(self, inputs: EnergyInputs) -> torch.Tensor:
         d = _distances(inputs, "Tether")
         mask = _tether_mask(required(inputs, "tethered", "Tether"), d)
-        energy = tether_energy(d, self.mu_tether, self.f_max_of(d))
+        limits = getattr(inputs.obstacles, "f_max", None) if isinstance(inputs, EnergyInputs) else None
+        energy = tether_energy(d, self.mu_tether, self.f_max_of(d, limits))
         return torch.where(mask, energy, torch.zeros_like(energy)).sum()
 
     def force(self, distances: torch.Tensor, tethered: torch.Tensor) -> torch.Tensor:
@@ -127,9 +137,10 @@ class Tether(nn.Module):
         force = tether_force(distances, self.mu_tether)
         return torch.where(mask, force, torch.zeros_like(force))
 
-    def ruptured(self, distances: torch.Tensor, tethered: torch.Tensor) -> torch.Tensor:
+    def ruptured(self, distances: torch.Tensor, tethered: torch.Tensor,
+                 limits: torch.Tensor | None = None) -> torch.Tensor:
         """(M,) bool: tethered obstacles whose tension exceeds F_max (to untether)."""
-        return self.force(distances, tethered) > self.f_max_of(distances)
+        return self.force(distances, tethered) > self.f_max_of(distances, limits)
 
     def extra_repr(self) -> str:
         return f"mu_tether={self.mu_tether}, f_max={self.f_max}"

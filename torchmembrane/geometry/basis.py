@@ -15,17 +15,24 @@ So every basis matrix acts on Y = X - offset, and the affine part (s1, 0, 0) is
 added to the value (and e_x to the s1-derivative).
 
 Shape legend: C = (n1 - 1)(n2 + 2) control points, N quadrature points,
-P points per triangle, E_c = (n1 - 1)(n2 - 1) cells (2 E_c triangles), 6 quantities
-(value, d1, d2, d11, d12, d22 with respect to s).
+P points per triangle, E_c = (n1 - 1)(n2 - 1) cells (2 E_c triangles), M arbitrary
+parameter points, 6 quantities (value, d1, d2, d11, d12, d22 with respect to s).
+
+The numpy functions (:func:`element_basis`, :func:`point_basis`, :func:`sparse_basis`)
+build the tables in float64; :class:`Basis` (an ``nn.Module`` of non-persistent
+buffers, so it follows ``.to()`` and stays out of every state dict) and
+:class:`PointBasis` hold them as torch tensors and do the products with Y.
 """
 from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 
 import numpy as np
 import scipy.sparse
 import torch
+from torch import nn
 
 from . import boxspline
 from .quadrature import Quadrature, local_points
@@ -192,3 +199,172 @@ def sparse_basis(basis: ElementBasis, num_control: int, quantities: int = 6) -> 
     cols = np.broadcast_to(index[None], values.shape)
     return scipy.sparse.csr_matrix((values.reshape(-1), (rows.reshape(-1), cols.reshape(-1))),
                                    shape=(quantities * n, num_control))
+
+
+# ---------------------------------------------------------------------- torch basis
+BACKENDS = ("element", "sparse")
+
+
+@dataclasses.dataclass(frozen=True)
+class PointBasis:
+    """The basis at M arbitrary parameter points, as torch tensors on one device.
+
+    Attributes:
+        index: (M, 12) int64 flat control indices of each point's box splines.
+        phi: (6, M, 12) basis quantities (value, d1, d2, d11, d12, d22) in s.
+        params: (M, 2) the parameter points s (nm), in the dtype of ``phi``.
+    """
+
+    index: torch.Tensor
+    phi: torch.Tensor
+    params: torch.Tensor
+
+    def __len__(self) -> int:
+        return self.params.shape[0]
+
+    def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> "PointBasis":
+        """A copy on ``device``; ``dtype`` applies to phi and params (index stays int64)."""
+        return PointBasis(self.index.to(device=device), self.phi.to(device=device, dtype=dtype),
+                          self.params.to(device=device, dtype=dtype))
+
+
+def point_basis_torch(grid: ControlGrid, s, dtype: torch.dtype = torch.float64,
+                      device: torch.device | str | None = None) -> PointBasis:
+    """:func:`point_basis` at s (M, 2) (tensor or array) as a :class:`PointBasis`.
+
+    The tables are computed in float64 (on the host, with numpy) and then cast to
+    ``dtype`` on ``device``; ``params`` is s itself in that dtype.  No range checks:
+    s1 is wrapped, s2 outside [0, L2] is extrapolated from the end cells.
+    """
+    s_np = np.asarray(torch.as_tensor(s).detach().cpu(), dtype=np.float64)
+    index, phi = point_basis(grid, s_np)
+    return PointBasis(
+        torch.as_tensor(index, device=device),
+        torch.as_tensor(phi, dtype=dtype, device=device),
+        torch.as_tensor(s_np, dtype=dtype, device=device),
+    )
+
+
+class _SparseProduct(torch.autograd.Function):
+    """y -> B y with a transpose stored once, so backward builds nothing."""
+
+    @staticmethod
+    def forward(ctx, matrix, matrix_t, y):
+        ctx.matrix_t = matrix_t
+        return matrix @ y
+
+    @staticmethod
+    def backward(ctx, grad):
+        return None, None, ctx.matrix_t @ grad.contiguous()
+
+
+def _to_torch_csr(mat: scipy.sparse.spmatrix, dtype, device) -> torch.Tensor:
+    mat = mat.tocsr()
+    mat.sort_indices()
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta")
+        return torch.sparse_csr_tensor(
+            torch.as_tensor(mat.indptr, dtype=torch.int64),
+            torch.as_tensor(mat.indices, dtype=torch.int64),
+            torch.as_tensor(mat.data),
+            size=mat.shape,
+            check_invariants=True,
+        ).to(device=device, dtype=dtype)
+
+
+class Basis(nn.Module):
+    """The fixed basis of a membrane: ``rule`` on every triangle of ``grid``, as torch tensors.
+
+    Everything here is derived from (grid, rule), so all buffers are non-persistent:
+    they follow ``.to()`` (device, and dtype for the floating ones) but are in no state
+    dict, and a state dict of control points loads whatever the rule.
+
+    Buffers (point i = (o, p, e): orientation o, rule point p, cell e; N = 2 P E_c):
+        offset: (n1 - 1, n2 + 2, 3) the affine part (j1 h1, 0, 0), X = Y + offset.
+        index: (2, 12, E_c) int64 flat control indices of each triangle's box splines
+            (the gather layout of :meth:`derivatives`).
+        phi: (2, 6 P, 12) basis quantities, row k P + p = quantity k at rule point p.
+        params: (N, 2) parameter points s of the quadrature points.
+        param_weights: (N,) parameter-space quadrature weights (sum = L1 L2).
+        matrix, matrix_t: (6 N, C) stacked sparse CSR basis and its transpose with
+            ``backend="sparse"``; None with ``backend="element"``.
+
+    Args:
+        grid, rule: the control grid and quadrature rule.
+        dtype, device: of the floating buffers (index is int64 on ``device``).
+        backend: ``"element"`` (gather + batched dense product) or ``"sparse"``.
+    """
+
+    def __init__(self, grid: ControlGrid, rule: Quadrature, *, dtype: torch.dtype = torch.float64,
+                 device: torch.device | str | None = None, backend: str = "element"):
+        super().__init__()
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        self.grid, self.rule, self.backend = grid, rule, backend
+        element = element_basis(grid, rule)
+        p = element.phi.shape[2]
+        to = dict(dtype=dtype, device=device)
+        self.register_buffer("offset", torch.as_tensor(grid.offset(), **to), persistent=False)
+        index = element.index.transpose(0, 2, 1).copy()  # (2, 12, E_c)
+        self.register_buffer("index", torch.as_tensor(index, device=device), persistent=False)
+        self.register_buffer("phi", torch.as_tensor(element.phi.reshape(2, 6 * p, 12), **to), persistent=False)
+        self.register_buffer("params", torch.as_tensor(element.params, **to), persistent=False)
+        self.register_buffer("param_weights", torch.as_tensor(element.param_weights, **to), persistent=False)
+        matrix = sparse_basis(element, grid.num_control) if backend == "sparse" else None
+        for name, mat in (("matrix", matrix), ("matrix_t", None if matrix is None else matrix.T)):
+            self.register_buffer(name, None if mat is None else _to_torch_csr(mat, dtype, device), persistent=False)
+
+    @property
+    def num_points(self) -> int:
+        """N, the number of quadrature points."""
+        return self.params.shape[0]
+
+    @property
+    def points_per_triangle(self) -> int:
+        """P, the rule's points on each triangle."""
+        return self.phi.shape[1] // 6
+
+    @property
+    def num_cells(self) -> int:
+        """E_c, the number of cells (each two triangles)."""
+        return self.index.shape[2]
+
+    def extra_repr(self) -> str:
+        return f"rule={self.rule.name!r}, points={self.num_points}, backend={self.backend!r}"
+
+    def periodic_part(self, control_points: torch.Tensor) -> torch.Tensor:
+        """(C, 3) the periodic coefficients Y = X - offset of control points X (n1 - 1, n2 + 2, 3)."""
+        return (control_points - self.offset).reshape(-1, 3)
+
+    def derivatives(self, y: torch.Tensor, second_order: bool = True) -> torch.Tensor:
+        """(6, N, 3) the periodic part D of r and its derivatives at the quadrature points.
+
+        D_{k, (o, p, e)} = sum_{j < 12} phi[o, k P + p, j] Y[index[o, j, e]]  for quantity k
+        (value, d1, d2, d11, d12, d22); with ``second_order=False`` only k < 3: (3, N, 3).
+
+        Args:
+            y: (C, 3) periodic coefficients (:meth:`periodic_part`).
+        """
+        n = self.num_points
+        k = 6 if second_order else 3
+        if self.matrix is not None:
+            return _SparseProduct.apply(self.matrix, self.matrix_t, y).reshape(6, n, 3)[:k]
+        e, p = self.num_cells, self.points_per_triangle
+        g = y[self.index].reshape(2, 12, 3 * e)  # (2, 12, 3 E_c)
+        out = torch.matmul(self.phi[:, : k * p], g)  # (2, k P, 3 E_c)
+        return out.reshape(2, k, -1, e, 3).transpose(0, 1).reshape(k, n, 3)
+
+    def at(self, s) -> PointBasis:
+        """The basis at parameter points s (M, 2), in this module's dtype and device (see :func:`point_basis_torch`)."""
+        return point_basis_torch(self.grid, s, dtype=self.phi.dtype, device=self.phi.device)
+
+    @staticmethod
+    def evaluate(y: torch.Tensor, points: PointBasis) -> torch.Tensor:
+        """(6, M, 3) the periodic part of r and its derivatives at ``points``.
+
+        D_{k, m} = sum_{j < 12} phi[k, m, j] Y[index[m, j]].
+
+        Args:
+            y: (C, 3) periodic coefficients; points: the basis at M points.
+        """
+        return torch.einsum("dmk,mkc->dmc", points.phi, y[points.index])  # (6, M, 3)

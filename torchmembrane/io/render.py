@@ -6,9 +6,11 @@ from pathlib import Path
 
 import matplotlib
 from matplotlib.figure import Figure  # the object API: no pyplot, no global backend switch
-import torch
 
 from .figures import save_meshes
+from .trajectory import membrane_at, read_trajectory, step_paths
+
+__all__ = ["membrane_at", "read_records", "render"]
 
 
 def read_records(folder: Path) -> list[dict]:
@@ -19,19 +21,6 @@ def read_records(folder: Path) -> list[dict]:
             rec = json.loads(line)
             by_step[rec["step"]] = rec
     return [by_step[k] for k in sorted(by_step)]
-
-
-def membrane_at(folder: Path, step: int):
-    """The Membrane of a run folder at a recorded step (from trajectory.pt and scene.json)."""
-    from ..membrane import Membrane
-    from ..simulation.scene import Scene
-
-    folder = Path(folder)
-    scene = Scene.from_dict(json.loads((folder / "scene.json").read_text()))
-    traj = torch.load(folder / "trajectory.pt")
-    m = scene.membrane
-    return Membrane(m.n1, m.n2, m.x_max, m.L2, q=m.q, rule=m.rule, order=m.order,
-                    control_points=traj["control_points"][step].to(scene.torch_dtype), dtype=scene.torch_dtype)
 
 
 def render(folder: Path | str, snapshots: int = 6) -> list[Path]:
@@ -84,14 +73,14 @@ def render(folder: Path | str, snapshots: int = 6) -> list[Path]:
         paths.append(out / "forces.png")
         fig.savefig(paths[-1], dpi=110)
     
-    if (folder / "trajectory.pt").exists():
-        traj = torch.load(folder / "trajectory.pt")
+    if step_paths(folder):
+        traj = read_trajectory(folder)
         count = len(traj["time"])
         picks = sorted({round(k * (count - 1) / max(snapshots - 1, 1)) for k in range(snapshots)})
         meshes, obstacles = {}, {}
         for k in picks:
             title = f"t = {float(traj['time'][k]):.2f} s"
             meshes[title] = membrane_at(folder, k).to_trimesh()
-            obstacles[title] = traj["obstacles"][k].numpy()
+            obstacles[title] = traj["obstacles"][k].double().numpy()
         paths.append(save_meshes(out / "snapshots.png", meshes, obstacles, ncols=3))
     return paths

@@ -11,6 +11,9 @@ Convergence: ``|g|_inf <= max(grad_tol_abs, grad_tol * |g_0|_inf)`` or a relativ
 energy change below ``energy_tol`` in two consecutive iterations.  A failed line
 search restores the parameters of the last accepted point; a closure that raises
 restores them and re-raises; a zero gradient at the start returns at once.
+
+Like ``torch.optim.LBFGS``, ``step(closure)`` returns the loss (here the final one,
+detached); what the solve did is in ``optimizer.last_result`` (a :class:`SolveResult`).
 """
 from __future__ import annotations
 
@@ -25,7 +28,7 @@ from .linesearch import backtracking
 
 @dataclasses.dataclass
 class SolveResult:
-    """What one ``step(closure)`` did.
+    """What one ``step(closure)`` did (``PreconditionedLBFGS.last_result``).
 
     Attributes:
         converged: a tolerance was met.
@@ -58,6 +61,10 @@ class PreconditionedLBFGS(torch.optim.Optimizer):
         grad_tol: relative gradient tolerance (to |g_0|_inf).
         grad_tol_abs: absolute gradient tolerance (energy units per parameter unit).
         energy_tol: relative energy change tolerance.
+
+    Attributes:
+        last_result: the :class:`SolveResult` of the latest ``step`` (None before the
+            first, or when the latest raised).
     """
 
     def __init__(self, params, history: int = 10, max_iter: int = 200, grad_tol: float = 1e-6,
@@ -75,6 +82,7 @@ class PreconditionedLBFGS(torch.optim.Optimizer):
             raise ValueError("PreconditionedLBFGS supports a single parameter group")
         self._params = self.param_groups[0]["params"]
         self._precondition: Callable[[torch.Tensor], torch.Tensor] | None = None
+        self.last_result: SolveResult | None = None
 
     # ----------------------------------------------------------- flat views
     def _gather(self) -> torch.Tensor:
@@ -127,20 +135,27 @@ class PreconditionedLBFGS(torch.optim.Optimizer):
 
     # ----------------------------------------------------------- step
     @torch.no_grad()
-    def step(self, closure) -> SolveResult:
+    def step(self, closure) -> torch.Tensor:
         """Minimise the closure's objective; the closure zeroes grads, evaluates and backpropagates.
 
         The closure returns the loss tensor, or ``(loss, parts)`` with ``parts`` a dict of
         named scalar tensors.
+
+        Returns:
+            the loss at the final (accepted) point, detached; ``float(loss)`` equals
+            ``self.last_result.energy``, which with the rest of the solve's details is set
+            by every call that returns.
         """
         group = self.param_groups[0]
         counts = {"evaluations": 0}
+        self.last_result = None
 
         def evaluate():
             with torch.enable_grad():
                 out = closure()
             counts["evaluations"] += 1
             loss, parts = out if isinstance(out, tuple) else (out, {})
+            counts["loss"] = torch.as_tensor(loss).detach()  # the tensor behind the float returned
             return float(loss), {k: float(v) for k, v in parts.items()}
 
         x0 = self._gather()
@@ -155,18 +170,20 @@ class PreconditionedLBFGS(torch.optim.Optimizer):
                 + (f" (terms: {', '.join(k for k, v in parts0.items() if not math.isfinite(v))})" if parts0 else "")
             )
         g = self._gather_grad()
+        loss = counts["loss"]  # the loss tensor at the current point x, beside f
         f_start, parts = f, parts0
         g0_norm = g.abs().max().item()
         tol = max(group["grad_tol_abs"], group["grad_tol"] * g0_norm)
         result = dict(iterations=0, line_search_steps=0)
 
         def finish(converged, reason):
-            return SolveResult(
+            self.last_result = SolveResult(
                 converged=converged, reason=reason, iterations=result["iterations"],
                 evaluations=counts["evaluations"], line_search_steps=result["line_search_steps"],
                 energy=f, energy_start=f_start, grad_norm=g.abs().max().item(),
                 parts_change={k: parts[k] - parts0[k] for k in parts0 if k in parts},
             )
+            return loss
 
         if g0_norm == 0.0:
             return finish(True, "zero gradient at the start")
@@ -188,6 +205,7 @@ class PreconditionedLBFGS(torch.optim.Optimizer):
                 self._assign(x + t * d)
                 value, trial_parts = evaluate()
                 trial["parts"] = trial_parts  # backtracking returns on the accepted evaluation
+                trial["loss"] = counts["loss"]
                 return value
 
             try:
@@ -214,7 +232,7 @@ class PreconditionedLBFGS(torch.optim.Optimizer):
                     mem["s"].pop(0)
                     mem["y"].pop(0)
             change = abs(ls.value - f)
-            x, f, g = x + s, ls.value, g_new
+            x, f, g, loss = x + s, ls.value, g_new, trial["loss"]
             result["iterations"] = it
             if g.abs().max().item() <= tol:
                 return finish(True, f"gradient below {tol:.3g}")

@@ -50,11 +50,10 @@ def project_psd(blocks: torch.Tensor) -> torch.Tensor:
 
 def assemble(membrane, blocks: torch.Tensor) -> scipy.sparse.csc_matrix:
     """Sparse (3C, 3C) matrix sum_e K_e from per-point blocks in the membrane's point order."""
-    phi = membrane._phi.detach()  # (2, 6 P, 12)
-    index = membrane._index  # (2, 12, E)
-    e = index.shape[2]
-    p = phi.shape[1] // 6
-    phi = phi.reshape(2, 6, p, 12)
+    basis = membrane.basis
+    index = basis.index  # (2, 12, E)
+    e, p = basis.num_cells, basis.points_per_triangle
+    phi = basis.phi.detach().reshape(2, 6, p, 12)  # (2, 6, P, 12)
     h = blocks.reshape(2, p, e, 6, 3, 6, 3)
     k = torch.einsum("opedcfg,odpk,ofpl->oekclg", h, phi, phi)  # (2, E, 12, 3, 12, 3)
     dof = (index.transpose(1, 2)[..., None] * 3 + torch.arange(3, device=index.device)).reshape(2, e, 36)  # (2, E, 36)
@@ -144,14 +143,14 @@ def local_hessian(membrane, local_energy: Callable[[torch.Tensor], torch.Tensor]
 
     Args:
         membrane: the Membrane (element backend).
-        local_energy: maps the periodic derivatives D (6, N, 3) (as ``membrane._derivatives()``)
+        local_energy: maps the periodic derivatives D (6, N, 3) (as ``membrane.derivatives()``)
             to the sum of the local energy terms.
         extra: further sparse (3C, 3C) PSD matrices to add (e.g. :func:`point_gram`).
         low_rank: vectors u (3C,) whose outer products u u^T are added, applied with the
             Woodbury identity (e.g. sqrt(2 mu_area) dA/dX for the global area penalty).
     """
     with torch.no_grad():
-        derivs = membrane._derivatives()
+        derivs = membrane.derivatives()
     blocks = project_psd(block_hessians(local_energy, derivs))
     mat = assemble(membrane, blocks)
     for m in extra or []:

@@ -14,7 +14,10 @@ fixed-point formulation needs and the solver updates between minimizations:
 * the reference shape of the tangential friction (the last accepted shape).
 
 Only what the terms ask for (their ``requires``) is computed: no boundary lines, no
-distance search and no frozen shape unless a term reads them.
+distance search and no frozen shape unless a term reads them.  The problem names no
+concrete term: it sums the terms of its effects, asks each effect for its share of the
+preconditioner and its obstacle forces, and lets each reset its state at the start of a
+solve (torchmembrane.effects).
 """
 from __future__ import annotations
 
@@ -25,19 +28,13 @@ import torch
 from torch import nn
 
 from .. import distance as _distance
-from ..energies import AreaGlobal, AreaLocal, Bending, EnergyInputs, EnergySum, Tension
-from ..energies.boundary import EdgeHold, RearBoundary
-from ..energies.contact import Push, Tether
-from ..energies.forces import Volume
-from ..energies.regularization import MeshRegularity, TangentialFriction
-from ..geometry.basis import point_basis
+from ..effects import Effect
+from ..energies import EnergyInputs, EnergySum
+from ..geometry.basis import PointBasis
 from ..geometry.surface import Geometry
 from ..membrane import Membrane
 from ..obstacles import Obstacles
-from ..optim.preconditioner import HessianApproximation, isotropic_point_gram, local_hessian, point_gram
-
-#: terms whose energy is a sum of per-point densities of D (see optim.preconditioner)
-LOCAL_TERMS = (Bending, AreaLocal, Tension, TangentialFriction, MeshRegularity, Volume)
+from ..optim.preconditioner import HessianApproximation, local_hessian
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,15 +58,25 @@ class QuasistaticProblem(nn.Module):
 
     Args:
         membrane: the Membrane (for obstacles: ``rule="paper"``, whose quadrature points are the fine grid).
-        terms: named energy terms (nn.Modules taking EnergyInputs).
+        effects: the effects of the scene (torchmembrane.effects.build_effects), in order; their
+            terms are summed in that order.
         obstacles: the obstacle buffers, required when a term reads distances.
         points_per_cell: boundary samples per cell edge for terms that read the rear boundary.
     """
 
-    def __init__(self, membrane: Membrane, terms: dict[str, nn.Module], obstacles: Obstacles | None = None,
+    def __init__(self, membrane: Membrane, effects: list[Effect], obstacles: Obstacles | None = None,
                  points_per_cell: int = 4):
         super().__init__()
         self.membrane = membrane
+        self.effects = list(effects)
+        terms = {}
+        for effect in self.effects:
+            for name, term in effect.terms.items():
+                if name in terms:
+                    raise ValueError(f"two effects add a term named {name!r}")
+                terms[name] = term
+        if not terms:
+            raise ValueError("the problem has no energy term")
         self.energy = EnergySum(**terms)
         self.obstacles = obstacles
         self.requires = self.energy.requires
@@ -82,6 +89,22 @@ class QuasistaticProblem(nn.Module):
         self.counts = collections.Counter()  # evaluations of each term and of each input
         #: second derivatives (and curvatures) only when a term needs them
         self.second_order = any(getattr(t, "needs_second_derivatives", False) for t in self.energy.terms.values())
+        self._local = [t for e in self.effects if e.local for t in e.terms.values()]
+
+    @classmethod
+    def of(cls, membrane: Membrane, effects: dict, obstacles: Obstacles | None = None,
+           points_per_cell: int = 4) -> "QuasistaticProblem":
+        """The problem of ``effects`` (name -> config dict, as in a scene's [effects]) on ``membrane``.
+
+        The membrane's current shape is the initial one (area target, references).
+        ``QuasistaticProblem.of(mem, {"bending": {"mu_bend": 82.0}, "area": {"mu_area": 1e-3}})``.
+        """
+        from ..effects import BuildContext, build_effects
+
+        context = BuildContext.initial(membrane, obstacles, points_per_cell)
+        x = membrane.control_points
+        return cls(membrane, build_effects(effects, context, dtype=x.dtype, device=x.device), obstacles,
+                   points_per_cell)
 
     # ------------------------------------------------------------ frozen state
     @property
@@ -106,9 +129,8 @@ class QuasistaticProblem(nn.Module):
                 images = pts - shift
                 s = _distance.project(mem, images, near.params)
         self.counts["search"] += 1
-        index, phi = point_basis(mem.grid, s.cpu().double().numpy())
-        return ContactPoints(s, images, torch.as_tensor(index, device=pts.device),
-                             torch.as_tensor(phi, dtype=pts.dtype, device=pts.device))
+        basis = mem.basis.at(s.cpu().double().numpy())  # s2 of a projection lies in [0, L2]
+        return ContactPoints(s, images, basis.index, basis.phi)
 
     def freeze(self) -> float:
         """Freeze M* and the contact points at the current shape.
@@ -133,45 +155,10 @@ class QuasistaticProblem(nn.Module):
         ds[:, 0] = torch.remainder(ds[:, 0] + self.membrane.grid.x_max / 2, self.membrane.grid.x_max) - self.membrane.grid.x_max / 2
         return float(torch.linalg.vector_norm(ds, dim=-1).max())
 
-    def set_friction_reference(self) -> None:
-        """Make the current shape the reference of every TangentialFriction term."""
-        with torch.no_grad():
-            geo = self.membrane(second_order=False)
-        for term in self.energy.terms.values():
-            if isinstance(term, TangentialFriction):
-                term.set_reference(geo)
-
-    @torch.no_grad()
-    def follow_engaged_tethers(self, new_points: torch.Tensor) -> int:
-        """Move the surface at every engaged tether by its obstacle's coming move; returns how many moved.
-
-        A tether is engaged when it is tethered and 0 < d < d_c = F_max / k at the contact
-        point s* (re-projected here).  For an obstacle moving by Delta, the control points of the
-        contact's element get the least-norm change that moves r(s*) by Delta,
-
-            Delta X_j = phi_j(s*) Delta / sum_k phi_k(s*)^2,
-
-        so the next solve starts with the tether as stretched as it was (a predictor: the
-        minimization then smooths the dent).  This keeps the shape on the branch that
-        depends continuously on time (paper, section 2) when an obstacle moves further in
-        one step than the tether's cap length.
-        """
-        tether = self.tether_term()
-        if tether is None or self.obstacles is None or not bool(self.obstacles.tethered.any()):
-            return 0
-        self.freeze()  # contact points of the current shape (a re-parametrization may have moved s*)
-        d = self.distances()
-        engaged = self.obstacles.tethered & (d > 0) & (d < tether.breaking_distances(d))
-        delta = new_points - self.obstacles.points
-        engaged &= torch.linalg.vector_norm(delta, dim=-1) > 0
-        if not bool(engaged.any()):
-            return 0
-        phi = self.contact.phi[0][engaged]  # (K, 12) basis values at s*
-        index = self.contact.index[engaged]  # (K, 12)
-        change = phi[..., None] * (delta[engaged] / (phi**2).sum(-1, keepdim=True))[:, None, :]  # (K, 12, 3)
-        flat = self.membrane.control_points.view(-1, 3)
-        flat.index_add_(0, index.reshape(-1), change.reshape(-1, 3))
-        return int(engaged.sum())
+    def start_solve(self) -> None:
+        """Let every effect reset what it keeps per solve (a friction's reference shape)."""
+        for effect in self.effects:
+            effect.start_solve(self)
 
     # ------------------------------------------------------------ evaluation
     def contact_geometry(self) -> Geometry:
@@ -179,7 +166,7 @@ class QuasistaticProblem(nn.Module):
         if self.contact is None:
             self.freeze()
         c = self.contact
-        return self.membrane._evaluate_basis(c.index, c.phi, c.params)
+        return self.membrane.evaluate_points(PointBasis(c.index, c.phi, c.params))
 
     def distances(self, geometry: Geometry | None = None) -> torch.Tensor:
         """Signed distances (M,) at the frozen contact points: (r(s*) - F) . n(s*), > 0 inside."""
@@ -196,6 +183,7 @@ class QuasistaticProblem(nn.Module):
         if "distances" in req:
             fields["distances"] = self.distances(geometry)
             fields["tethered"] = self.obstacles.tethered
+            fields["obstacles"] = self.obstacles
         if "frozen_geometry" in req:
             if self.frozen_geometry is None:
                 self.freeze()
@@ -223,13 +211,12 @@ class QuasistaticProblem(nn.Module):
 
     # ------------------------------------------------------------ preconditioner
     def local_energy(self, derivs: torch.Tensor) -> torch.Tensor:
-        """Sum of the local terms as a function of the periodic derivatives D (6, N, 3)."""
+        """Sum of the local effects' terms as a function of the periodic derivatives D (6, N, 3)."""
         geo = self.membrane.geometry_from_periodic(derivs)
-        local = [t for t in self.energy.terms.values() if isinstance(t, LOCAL_TERMS)]
-        if not local:
+        if not self._local:
             return 0.0 * derivs.sum()
         inputs = EnergyInputs(geometry=geo, frozen_geometry=self.frozen_geometry)
-        return torch.stack([t(inputs) for t in local]).sum()
+        return torch.stack([t(inputs) for t in self._local]).sum()
 
     def preconditioner(self, shift: float = 1e-6, reduction=None):
         """``apply(v) ~ H^{-1} v``: :meth:`hessian` factorized (``reduction`` (3C, n) maps it to other unknowns)."""
@@ -238,60 +225,41 @@ class QuasistaticProblem(nn.Module):
     def hessian(self) -> HessianApproximation:
         """The sparse projected-Hessian approximation at the current shape (see optim.preconditioner).
 
-        Besides the local terms it includes the local part of the rear-boundary penalty,
-        2 mu_rear sum_k w_k (phi_k phi_k^T) kron (d d^T), the exact Hessian of the edge hold,
-        2 mu_edge sum_k w0_k (phi_k phi_k^T) kron I, the rank-one Gauss-Newton
-        part 2 mu_area (dA/dX)(dA/dX)^T of the global area penalty, and the Gauss-Newton
-        blocks of the active contacts (2 mu_push, or k for a stretched tether, times
-        (phi phi^T) kron (n n^T) at the contact point).
+        The per-point blocks of the local effects' terms, plus every other effect's share
+        (Effect.hessian: sparse PSD matrices and low-rank terms), in the effects' order.
         """
         self.counts["preconditioner"] += 1
         extra, low_rank = [], []
-        for term in self.energy.terms.values():
-            if isinstance(term, RearBoundary):
-                with torch.no_grad():
-                    line = self.membrane.boundary(self.points_per_cell)
-                params = line.geometry.params.cpu().double().numpy()
-                weights = 2 * term.mu_rear * line.weights.cpu().double().numpy()
-                extra.append(point_gram(self.membrane.grid, params, weights, term.direction.cpu().double().numpy()))
-            if isinstance(term, EdgeHold):
-                with torch.no_grad():
-                    line = self.membrane.boundary(self.points_per_cell)
-                params = line.geometry.params.cpu().double().numpy()
-                weights = 2 * term.mu_edge * term.ref_weights.cpu().double().numpy()
-                extra.append(isotropic_point_gram(self.membrane.grid, params, weights))
-            if isinstance(term, AreaGlobal):
-                x = self.membrane.control_points
-                with torch.enable_grad():
-                    (grad,) = torch.autograd.grad(self.membrane().area, x)
-                low_rank.append((2 * term.mu_area) ** 0.5 * grad.reshape(-1))
-            if isinstance(term, (Push, Tether)):
-                with torch.no_grad():
-                    geo = self.contact_geometry()
-                    d = _distance.normal_plane_distance(geo.points, geo.normals, self.contact.images)
-                if isinstance(term, Push):
-                    weight = torch.where(d < 0, 2 * term.mu_push, 0.0)
-                else:  # the spring acts while 0 < d < d_c on tethered obstacles
-                    active = self.obstacles.tethered & (d > 0) & (d < term.breaking_distances(d))
-                    weight = torch.where(active, term.mu_tether, 0.0)
-                if bool((weight > 0).any()):
-                    extra.append(point_gram(self.membrane.grid, self.contact.params.cpu().double().numpy(),
-                                            weight.cpu().double().numpy(), geo.normals.cpu().double().numpy()))
+        for effect in self.effects:
+            share = effect.hessian(self)
+            if share is not None:
+                extra += share.matrices
+                low_rank += share.low_rank
         return local_hessian(self.membrane, self.local_energy, extra=extra, low_rank=low_rank)
 
     # ------------------------------------------------------------ diagnostics
+    @torch.no_grad()
+    def contact_distances(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Signed distances (M,) and unit normals (M, 3) at the frozen contact points (no gradients)."""
+        geo = self.contact_geometry()
+        return _distance.normal_plane_distance(geo.points, geo.normals, self.contact.images), geo.normals
+
+    @torch.no_grad()
     def obstacle_forces(self) -> dict[str, torch.Tensor]:
-        """Per obstacle (M,): distance d (nm), push force 2 mu_push d_- and tether tension k d_+ (pN)."""
-        with torch.no_grad():
-            geo = self.membrane()
-            d = self.distances(geo)
-            out = {"distance": d, "push": torch.zeros_like(d), "tether": torch.zeros_like(d)}
-            for term in self.energy.terms.values():
-                if isinstance(term, Push):
-                    out["push"] = 2 * term.mu_push * torch.clamp(-d, min=0.0)
-                if isinstance(term, Tether):
-                    out["tether"] = term.force(d, self.obstacles.tethered)
+        """Per obstacle (M,): the distance d (nm), and each obstacle effect's force on the membrane (pN, > 0 pushes)."""
+        d = self.distances(self.membrane())
+        out = {"distance": d}
+        for effect in self.effects:
+            force = effect.obstacle_forces(self, d)
+            if force is not None:
+                out[effect.name] = force
         return out
 
-    def tether_term(self) -> Tether | None:
-        return next((t for t in self.energy.terms.values() if isinstance(t, Tether)), None)
+    def net_obstacle_forces(self) -> torch.Tensor:
+        """(M,) the sum of the effects' forces of each obstacle on the membrane (pN, > 0 pushes)."""
+        forces = self.obstacle_forces()
+        total = torch.zeros_like(forces["distance"])
+        for name, force in forces.items():
+            if name != "distance":
+                total = total + force
+        return total

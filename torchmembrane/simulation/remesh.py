@@ -162,7 +162,8 @@ class Reparametrizer(nn.Module):
         gram = isotropic_point_gram(grid, params, weights)
         optimizer = PreconditionedLBFGS([membrane.control_points], max_iter=self.max_iter, grad_tol=1e-6)
         optimizer.set_preconditioner(local_hessian_preconditioner(membrane, local_energy, extra=[gram]))
-        result = optimizer.step(closure)
+        optimizer.step(closure)
+        result = optimizer.last_result
         with torch.no_grad():
             new = membrane(second_order=False)
             moved = float(surface_offset(new.points, old).abs().max())

@@ -1,22 +1,21 @@
-"""Run a scene into a run folder: step records, TensorBoard, meshes, checkpoints, resume.
+"""Run a scene into a run folder: a loop over Simulation.step with writers, checkpoints and resume.
 
 Run folder layout (everything a later ``render``, ``export`` or notebook reads):
 
     scene.json            the scene as a dict (Scene.to_dict)
-    records.jsonl         one StepRecord per line
-    trajectory.pt         {"time": (S,), "control_points": (S, n1-1, n2+2, 3), "obstacles": (S, M, 3),
-                           "tethered": (S, M)} for every step
-    checkpoints/          atomic checkpoints every ``output.checkpoint_every`` steps and on SIGINT/SIGTERM
+    records.jsonl         one StepRecord per line, appended as the run goes
+    trajectory/           the state of every step (io.trajectory) and the grid (membrane.json)
+    trajectory.pt         the whole trajectory in one file (io.trajectory.read_trajectory), at the end
+    checkpoints/          atomic checkpoints of the simulation state every ``output.checkpoint_every``
+                          steps and on SIGINT/SIGTERM
     tensorboard/          event files of the real SummaryWriter (scalars per term, meshes)
     meshes/step_XXXXXX.ply  membrane snapshots (trimesh) every ``output.mesh_every`` steps and at events
-    final_state.pt        {"membrane": state_dict, "problem": state_dict, "step", "time"}
+    final_state.pt        {"state": SimulationState, "membrane": state_dict, "step", "time"}
     summary.json          steps, wall time, convergence, ruptures, final energies
 
-A checkpoint holds the membrane and problem state dicts (control points, obstacle
-buffers, tether set, energy buffers), the step counter, the time, the records and
-the trajectory so far, and the run's generator state; every other piece of state
-(frozen shape, contact points, optimizer memory) is rebuilt at the start of each
-solve from these, so a resumed run repeats an uninterrupted one exactly.
+A checkpoint holds the simulation state alone (simulation.state); on resume the records
+after it are dropped and those steps are run again, so a resumed run repeats an
+uninterrupted one exactly.
 """
 from __future__ import annotations
 
@@ -28,29 +27,70 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from ..io.checkpoint import load_latest_checkpoint, save_checkpoint, write_json_atomic
+from ..io.checkpoint import _write_atomic, load_latest_checkpoint, write_json_atomic
+from ..io.render import read_records
+from ..io.trajectory import read_trajectory, write_membrane_spec
+from ..io.writers import CheckpointWriter, MeshWriter, RecordsWriter, TensorBoardWriter, TrajectoryWriter
 from .build import build
-from .loop import simulate
+from .loop import Simulation
 from .scene import Scene
+from .state import SimulationState
 
 
 class _Stop(Exception):
     pass
 
 
-def _snapshot(run) -> dict:
-    obstacles = run.problem.obstacles
-    return {
-        "control_points": run.membrane.control_points.detach().cpu().clone(),
-        "obstacles": obstacles.points.detach().cpu().clone() if obstacles is not None else torch.zeros(0, 3),
-        "tethered": obstacles.tethered.detach().cpu().clone() if obstacles is not None else torch.zeros(0, dtype=torch.bool),
-    }
+def _membrane_spec(scene: Scene) -> dict:
+    m = scene.membrane
+    return {"n1": m.n1, "n2": m.n2, "x_max": m.x_max, "L2": m.L2, "q": m.q, "rule": m.rule, "order": m.order,
+            "dtype": scene.dtype}
 
 
-def _stack(snapshots: list, times: list) -> dict:
+def _resume(sim: Simulation, out: Path) -> bool:
+    """Restore the newest valid checkpoint and drop the records after it; False if there is none."""
+    found = load_latest_checkpoint(out / "checkpoints")
+    if found is None:
+        return False
+    state = SimulationState.from_dict(found[1]["state"])
+    sim.restore(state)
+    path = out / "records.jsonl"
+    kept = [r for r in read_records(out) if r["step"] <= state.step] if path.exists() else []
+    _write_atomic(path, "".join(json.dumps(r) + "\n" for r in kept).encode(), ".records.")
+    return True
+
+
+def _writers(scene: Scene, run, out: Path, resumed_at: int | None):
+    writers = [RecordsWriter(out), TrajectoryWriter(out)]
+    monitor = None
+    if scene.output.tensorboard:
+        from ..monitor import Monitor
+
+        monitor = Monitor(out / "tensorboard", purge_step=None if resumed_at is None else resumed_at + 1)
+        writers.append(TensorBoardWriter(monitor, run.effects))
+    writers.append(MeshWriter(out, run.membrane, scene.output.mesh_every, monitor))
+    checkpoints = CheckpointWriter(out, scene.output.checkpoint_every)
+    return writers + [checkpoints], checkpoints
+
+
+def summarize(scene: Scene, out: Path, wall_this_session: float) -> dict:
+    """The summary dict of a finished run folder, from its records."""
+    records = read_records(out)
+    ruptures = [{"time": r["time"], "obstacle": e["obstacle"]} for r in records for e in r["events"]
+                if e["kind"] == "rupture"]
     return {
-        "time": torch.tensor(times, dtype=torch.float64),
-        **{k: torch.stack([s[k] for s in snapshots]) for k in ("control_points", "obstacles", "tethered")},
+        "name": scene.name,
+        "steps": len(records),
+        "time": records[-1]["time"],
+        "wall_time": sum(r["wall_time"] for r in records),
+        "wall_time_this_session": wall_this_session,
+        "converged_steps": sum(r["converged"] for r in records),
+        "unconverged_steps": [r["step"] for r in records if not r["converged"]],
+        "ruptures": ruptures,
+        "final_energy": records[-1]["energy"],
+        "final_parts": records[-1]["parts"],
+        "min_area_ratio": min(r["min_area_ratio"] for r in records),
+        "max_area_ratio": max(r["max_area_ratio"] for r in records),
     }
 
 
@@ -67,118 +107,56 @@ def run_scene(scene: Scene, out: Path | str, *, resume: bool = False, device=Non
     out = Path(out)
     if scene.time is None:
         raise ValueError(f"scene {scene.name!r} has no [time] section, so there is nothing to run")
-    scene.check_supported()
     run = build(scene, device=device)
-    with torch.no_grad():
-        initial_area_element = run.membrane().area_element.clone()  # the fit is deterministic: same on resume
+    sim = Simulation(run)
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out / "scene.json", scene.to_dict())
-    records, snapshots, times, step, t = [], [], [], 0, 0.0
-    relax = True
-    if resume:
-        found = load_latest_checkpoint(out / "checkpoints")
-        if found is not None:
-            _, state = found
-            run.membrane.load_state_dict(state["membrane"])
-            run.problem.set_friction_reference()  # sizes the friction's reference buffers for the load
-            run.problem.load_state_dict(state["problem"])
-            run.generator.set_state(state["generator"])
-            records, step, t = state["records"], state["step"], state["time"]
-            traj = state["trajectory"]
-            times = traj["time"].tolist()
-            snapshots = [{k: traj[k][i] for k in ("control_points", "obstacles", "tethered")} for i in range(len(times))]
-            relax = False
-    from ..monitor import Monitor
-
-    monitor = Monitor(out / "tensorboard", purge_step=step + 1 if not relax else None) if scene.output.tensorboard else None
-    (out / "meshes").mkdir(exist_ok=True)
-
-    def checkpoint():
-        save_checkpoint(out / "checkpoints", step, {
-            "membrane": run.membrane.state_dict(), "problem": run.problem.state_dict(),
-            "generator": run.generator.get_state(), "records": records, "step": step, "time": t,
-            "trajectory": _stack(snapshots, times) if snapshots else {},
-        })
-
+    write_membrane_spec(out, _membrane_spec(scene))
+    resumed = resume and _resume(sim, out)
+    writers, checkpoints = _writers(scene, run, out, sim.step_index if resumed else None)
     stop = {"signal": None}
 
     def handler(signum, frame):
         stop["signal"] = signum
 
     old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
-    tcfg = scene.time
-    total_steps = int(round(tcfg.t_end / tcfg.dt))
-    bar = tqdm(total=total_steps, initial=min(int(round(t / tcfg.dt)), total_steps), disable=not progress,
-               desc=scene.name, unit="step")
-    start_wall = time.perf_counter()
-    new_steps = 0
+    total_steps = int(round(scene.time.t_end / scene.time.dt))
+    bar = tqdm(total=total_steps, initial=min(int(round(sim.time / scene.time.dt)), total_steps),
+               disable=not progress, desc=scene.name, unit="step")
+    start_wall, new_steps, last = time.perf_counter(), 0, sim.state()
     try:
-        for rec in simulate(run.problem, run.motion, t_end=tcfg.t_end, dt=tcfg.dt, settings=run.settings,
-                            refine_events=tcfg.refine_events, start_step=step, start_time=t, relax=relax,
-                            reference_area_element=initial_area_element, reparametrizer=run.reparametrizer):
-            step, t = rec.step, rec.time
-            records.append(rec.to_dict())
-            snapshots.append(_snapshot(run))
-            times.append(t)
-            with (out / "records.jsonl").open("a") as f:
-                f.write(json.dumps(rec.to_dict()) + "\n")
-            if monitor is not None:
-                monitor.log(rec)
-            if step % scene.output.mesh_every == 0 or rec.ruptures:
-                mesh = run.membrane.to_trimesh()
-                mesh.export(out / "meshes" / f"step_{step:06d}.ply")
-                if monitor is not None:
-                    monitor.mesh("membrane", mesh, step)
+        while not sim.done:
+            rec = sim.step()
+            last = sim.state()
+            for writer in writers:
+                writer.on_step(rec, last)
             if not rec.converged:
-                tqdm.write(f"step {step} (t = {t:.3f} s) did not converge: {rec.reason}")
-            bar.n = min(int(round(t / tcfg.dt)), total_steps)
-            bar.set_postfix(E=f"{rec.energy:.4g}", it=rec.iterations, tethers=rec.tethered)
+                tqdm.write(f"step {rec.step} (t = {rec.time:.3f} s) did not converge: {rec.reason}")
+            bar.n = min(int(round(rec.time / scene.time.dt)), total_steps)
+            bar.set_postfix(E=f"{rec.energy:.4g}", it=rec.iterations)
             new_steps += 1
-            if step % scene.output.checkpoint_every == 0:
-                checkpoint()
-            if stop["signal"] is not None:
-                checkpoint()
-                raise _Stop()
-            if max_steps is not None and new_steps >= max_steps:
-                checkpoint()
+            if stop["signal"] is not None or (max_steps is not None and new_steps >= max_steps):
+                checkpoints.save(last)
                 raise _Stop()
     except _Stop:
-        return {"stopped": True, "step": step, "time": t}
+        return {"stopped": True, "step": sim.step_index, "time": sim.time}
     except FloatingPointError as err:
         # keep the last good state: the last recorded step, checkpointed so that the run can resume
-        if snapshots:
-            with torch.no_grad():
-                run.membrane.control_points.copy_(snapshots[-1]["control_points"].to(run.membrane.control_points))
-                if run.problem.obstacles is not None:
-                    run.problem.obstacles.move_to(snapshots[-1]["obstacles"].to(run.problem.obstacles.points))
-                    run.problem.obstacles.tethered.copy_(snapshots[-1]["tethered"].to(run.problem.obstacles.tethered.device))
-            checkpoint()
-        raise FloatingPointError(f"{scene.name}: the run stopped after step {step} (t = {t:.4g} s): {err}; "
-                                 f"the last good state is checkpointed in {out / 'checkpoints'}") from err
+        if last.relaxed:
+            sim.restore(last)
+            checkpoints.save(last)
+        raise FloatingPointError(f"{scene.name}: the run stopped after step {last.step} (t = {last.time:.4g} s): "
+                                 f"{err}; the last good state is checkpointed in {out / 'checkpoints'}") from err
     finally:
         bar.close()
         for s, h in old.items():
             signal.signal(s, h)
-        if monitor is not None:
-            monitor.close()
-    checkpoint()
-    torch.save({"membrane": run.membrane.state_dict(), "problem": run.problem.state_dict(), "step": step, "time": t},
-               out / "final_state.pt")
-    torch.save(_stack(snapshots, times), out / "trajectory.pt")
-    ruptures = [{"time": r["time"], "obstacle": i} for r in records for i in r["ruptures"]]
-    summary = {
-        "name": scene.name,
-        "steps": len(records),
-        "time": t,
-        "wall_time": sum(r["wall_time"] for r in records),
-        "wall_time_this_session": time.perf_counter() - start_wall,
-        "converged_steps": sum(r["converged"] for r in records),
-        "unconverged_steps": [r["step"] for r in records if not r["converged"]],
-        "ruptures": ruptures,
-        "final_energy": records[-1]["energy"],
-        "final_parts": records[-1]["parts"],
-        "min_area_ratio": min(r["min_area_ratio"] for r in records),
-        "max_area_ratio": max(r["max_area_ratio"] for r in records),
-    }
+        for writer in writers:
+            writer.close()
+    checkpoints.save(last)
+    torch.save({"state": last.to_dict(), "membrane": run.membrane.state_dict(), "step": last.step,
+                "time": last.time}, out / "final_state.pt")
+    torch.save(read_trajectory(out), out / "trajectory.pt")
+    summary = summarize(scene, out, time.perf_counter() - start_wall)
     write_json_atomic(out / "summary.json", summary)
     return summary

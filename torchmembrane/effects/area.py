@@ -1,0 +1,36 @@
+"""The global area penalty (paper section 3.1, Penalty 2): mu_area (A - A0)^2, A0 the initial area."""
+from __future__ import annotations
+
+import torch
+
+from typing import Optional
+
+from ..config import Config, Positive
+from ..energies import AreaGlobal
+from .base import Effect, HessianShare, register_effect
+
+
+class AreaConfig(Config):
+    """[effects.area]: mu_area in pN/nm^3 (Table 1: 1e-3); the target A0 (nm^2) defaults to the initial area."""
+
+    mu_area: Positive
+    target: Optional[Positive] = None
+
+
+@register_effect
+class AreaEffect(Effect):
+    """Keeps the total area near the initial one."""
+
+    name = "area"
+    Config = AreaConfig
+
+    def build(self, context):
+        target = self.config.target if self.config.target is not None else float(context.geometry.area)
+        return {"area": AreaGlobal(self.config.mu_area, target)}
+
+    def hessian(self, problem) -> HessianShare:
+        """The rank-one Gauss-Newton part 2 mu_area (dA/dX)(dA/dX)^T."""
+        x = problem.membrane.control_points
+        with torch.enable_grad():
+            (grad,) = torch.autograd.grad(problem.membrane().area, x)
+        return HessianShare(low_rank=[(2 * self.config.mu_area) ** 0.5 * grad.reshape(-1)])

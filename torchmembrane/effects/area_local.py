@@ -1,0 +1,37 @@
+"""The local area penalty (paper section 3.2): sqrt(a) kept within [alpha, beta] sqrt(a0)."""
+from __future__ import annotations
+
+from pydantic import model_validator
+
+from ..config import Config, Positive, field_error
+from ..energies import AreaLocal
+from .base import Effect, register_effect
+
+
+class AreaLocalConfig(Config):
+    """[effects.area_local]: mu_area_local in pN/nm, 0 < alpha < 1 < beta (sqrt(a0) of the initial shape)."""
+
+    mu_area_local: Positive
+    alpha: Positive
+    beta: Positive
+
+    @model_validator(mode="after")
+    def _bounds(self):
+        if self.alpha >= 1:
+            raise field_error("alpha", f"must be < 1, got {self.alpha:g}")
+        if self.beta <= 1:
+            raise field_error("beta", f"must be > 1, got {self.beta:g}")
+        return self
+
+
+@register_effect
+class AreaLocalEffect(Effect):
+    """Acts only on strongly stretched or compressed elements; a per-point density of D."""
+
+    name = "area_local"
+    Config = AreaLocalConfig
+    local = True
+
+    def build(self, context):
+        c = self.config
+        return {"area_local": AreaLocal.from_geometry(context.geometry, c.mu_area_local, c.alpha, c.beta)}

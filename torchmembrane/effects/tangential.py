@@ -1,0 +1,30 @@
+"""Tangential friction, a solver regularization: the tangential move since the last accepted shape costs."""
+from __future__ import annotations
+
+import torch
+
+from ..config import Config, Positive
+from ..energies.regularization import TangentialFriction
+from .base import Effect, register_effect
+
+
+class TangentialConfig(Config):
+    """[effects.tangential]: mu_tan in pN/nm^3; the term is named "friction"."""
+
+    mu_tan: Positive
+
+
+@register_effect
+class TangentialEffect(Effect):
+    """mu_tan/2 int |P_ref (r - r_ref)|^2 d sigma_ref, the reference reset at the start of every solve."""
+
+    name = "tangential"
+    Config = TangentialConfig
+    local = True
+
+    def build(self, context):
+        return {"friction": TangentialFriction(self.config.mu_tan)}
+
+    def start_solve(self, problem) -> None:
+        with torch.no_grad():
+            self.term.set_reference(problem.membrane(second_order=False))

@@ -1,0 +1,271 @@
+"""The tables of a scene other than its effects: membrane, obstacles and motion, time, solver, output.
+
+Each is a frozen pydantic model (:class:`torchmembrane.config.Config`); units nm, pN, s.
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from typing import Annotated, ClassVar, Optional
+
+import torch
+from pydantic import Field, model_validator
+
+from ..config import Config, Count, Flag, Integer, NonNegative, Number, Positive, Vector3, choice, field_error
+from ..effects.planned import NumberTable
+from ..geometry.basis import MIN_N1, MIN_N2
+from ..geometry.quadrature import RULES
+
+SHAPES = ("flat", "hairpin")
+MOTIONS = ("fixed", "piecewise_velocity")
+FILAMENT_PROCESSES = ("polymerization", "branching", "capping", "untethering")
+REPARAMETRIZE_TARGETS = ("metric", "area")  # simulation.remesh.TARGETS
+
+
+class InitialShape(Config):
+    """[membrane.initial]: ``shape = "flat"`` with ``L2`` (r = (s1, s2, 0)), or ``"hairpin"``.
+
+    The hairpin is :class:`torchmembrane.surfaces.Hairpin` with ``flat`` and ``turn`` (nm;
+    L2 = 2 flat + turn), shifted so that its foremost point (largest y) lies at
+    y = ``tip_y`` and its z range is centred at z = 0.  Keys of the other shape are refused.
+    """
+
+    shape: choice(*SHAPES)
+    L2: Optional[Positive] = None
+    flat: Optional[NonNegative] = None
+    turn: Optional[Positive] = None
+    tip_y: Optional[Number] = None
+
+    KEYS: ClassVar[dict] = {"flat": ("shape", "L2"), "hairpin": ("shape", "flat", "turn", "tip_y")}
+    REQUIRED: ClassVar[dict] = {"flat": ("L2",), "hairpin": ("flat", "turn")}
+
+    @classmethod
+    def allowed_keys(cls, data: dict) -> tuple[str, ...]:
+        return cls.KEYS.get(data.get("shape"), tuple(cls.model_fields))
+
+    @classmethod
+    def key_context(cls, data: dict) -> str:
+        return f" for shape = {data['shape']!r}" if data.get("shape") in cls.KEYS else ""
+
+    @model_validator(mode="after")
+    def _required(self):
+        for name in self.REQUIRED[self.shape]:
+            if getattr(self, name) is None:
+                raise field_error(name, f"is required but missing for shape = {self.shape!r}")
+        if self.shape == "hairpin" and self.tip_y is None:
+            object.__setattr__(self, "tip_y", 0.0)
+        return self
+
+    def to_dict(self) -> dict:
+        return {k: getattr(self, k) for k in self.KEYS[self.shape]}
+
+    @property
+    def parameter_length(self) -> float:
+        """L2 in nm: ``L2`` for a flat sheet, 2 flat + turn for a hairpin."""
+        return self.L2 if self.shape == "flat" else 2 * self.flat + self.turn
+
+    def surface(self, x_max: float) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
+        """``fn(s1, s2) -> (..., 3)`` positions in nm, for :meth:`Membrane.fit`."""
+        if self.shape == "flat":
+            def flat(s1: torch.Tensor, s2: torch.Tensor) -> torch.Tensor:
+                return torch.stack([s1, s2, torch.zeros_like(s1)], -1)
+            return flat
+        from ..surfaces import Hairpin
+
+        hairpin = Hairpin(L1=float(x_max), flat=self.flat, turn=self.turn)
+        ends = hairpin.fn(torch.zeros(2, dtype=torch.float64),
+                          torch.tensor([self.flat + self.turn / 2, hairpin.L2], dtype=torch.float64))
+        # the foremost point is the middle of the turn; z runs from 0 down to -depth
+        shift = torch.tensor([0.0, self.tip_y - float(ends[0, 1]), -0.5 * float(ends[1, 2])], dtype=torch.float64)
+
+        def shifted(s1: torch.Tensor, s2: torch.Tensor) -> torch.Tensor:
+            return hairpin.fn(s1, s2) + shift
+        return shifted
+
+
+class MembraneConfig(Config):
+    """[membrane]: n1 (periodic, >= 3) and n2 (>= 2) grid points, the period x_max (nm), the
+    quadrature (q >= 1 sub-triangles per edge, rule, order of "gauss") and the initial shape."""
+
+    n1: Annotated[Integer, Field(ge=MIN_N1)]
+    n2: Annotated[Integer, Field(ge=MIN_N2)]
+    x_max: Positive
+    initial: InitialShape
+    q: Count = 4
+    rule: choice(*RULES) = "paper"
+    order: Count = 4
+
+    def to_dict(self) -> dict:
+        out = super().to_dict()
+        out["initial"] = self.initial.to_dict()
+        return out
+
+    @property
+    def L2(self) -> float:
+        """Parameter length in s2 (nm), from the initial shape."""
+        return self.initial.parameter_length
+
+
+class Motion(Config):
+    """How an obstacle moves: ``kind = "fixed"`` or ``"piecewise_velocity"``.
+
+    For ``"piecewise_velocity"`` velocity k (nm/s) applies from ``times[k]`` (s) until
+    ``times[k + 1]`` (the last one for ever); before ``times[0]`` (>= 0) the obstacle
+    rests.  Positions are the exact integral of that piecewise-constant velocity.
+    """
+
+    kind: choice(*MOTIONS) = "fixed"
+    times: tuple[Number, ...] = ()
+    velocities: tuple[Vector3, ...] = ()
+
+    KEYS: ClassVar[dict] = {"fixed": ("kind",), "piecewise_velocity": ("kind", "times", "velocities")}
+
+    @classmethod
+    def allowed_keys(cls, data: dict) -> tuple[str, ...]:
+        return cls.KEYS.get(data.get("kind", "fixed"), tuple(cls.model_fields))
+
+    @classmethod
+    def key_context(cls, data: dict) -> str:
+        return f" for kind = {data.get('kind', 'fixed')!r}"
+
+    @model_validator(mode="after")
+    def _pieces(self):
+        if self.kind == "fixed":
+            return self
+        for name in ("times", "velocities"):
+            if name not in self.model_fields_set:
+                raise field_error(name, "is required but missing for kind = 'piecewise_velocity'")
+        times = self.times
+        if not times:
+            raise field_error("times", "must list at least one time")
+        if times[0] < 0:
+            raise field_error("times[0]", f"must be >= 0 (the simulation starts at t = 0), got {times[0]:g}")
+        for i in range(1, len(times)):
+            if times[i] <= times[i - 1]:
+                raise field_error(f"times[{i}]", f"times must be strictly ascending, got {times[i]:g} after "
+                                                 f"{times[i - 1]:g}")
+        if len(self.velocities) != len(times):
+            raise field_error("velocities", f"must have one 3-vector per time: {len(times)} times but "
+                                            f"{len(self.velocities)} velocities")
+        return self
+
+    def to_dict(self) -> dict:
+        return {"kind": "fixed"} if self.kind == "fixed" else super().to_dict()
+
+    def velocity_at(self, t: float) -> tuple[float, float, float]:
+        """Velocity (nm/s) at time t (s): that of the last times[k] <= t, zero before times[0]."""
+        current = (0.0, 0.0, 0.0)
+        for t0, v in zip(self.times, self.velocities):
+            if t < t0:
+                break
+            current = v
+        return current
+
+    def displacement(self, t: float) -> tuple[float, float, float]:
+        """Displacement (nm) from t = 0 to t (s), integrated exactly over the pieces."""
+        out = [0.0, 0.0, 0.0]
+        for k, (t0, v) in enumerate(zip(self.times, self.velocities)):
+            if t <= t0:
+                break
+            t1 = self.times[k + 1] if k + 1 < len(self.times) else math.inf
+            span = min(t, t1) - t0
+            for i in range(3):
+                out[i] += v[i] * span
+        return tuple(out)
+
+    def position_at(self, t: float, start: Sequence[float]) -> tuple[float, float, float]:
+        """Position (nm) at time t (s) of an obstacle that is at ``start`` at t = 0."""
+        return tuple(float(s) + d for s, d in zip(start, self.displacement(t)))
+
+    @property
+    def breakpoints(self) -> tuple[float, ...]:
+        """The times (s) at which the velocity changes (empty for a fixed obstacle)."""
+        return self.times
+
+
+class ObstacleConfig(Config):
+    """One [[obstacles]] entry: a point (nm) at t = 0 (x wraps with the period), tethered or not,
+    its motion, and optionally its own tether rupture force ``f_max`` (pN, overrides effects.tether.f_max)."""
+
+    position: Vector3
+    tethered: Flag = True
+    motion: Motion = Motion()
+    f_max: Optional[Positive] = None
+
+    def to_dict(self) -> dict:
+        out = {"position": list(self.position), "tethered": self.tethered, "motion": self.motion.to_dict()}
+        if self.f_max is not None:
+            out["f_max"] = self.f_max
+        return out
+
+    def position_at(self, t: float) -> tuple[float, float, float]:
+        """Position (nm) at time t (s)."""
+        return self.motion.position_at(t, self.position)
+
+
+class TimeConfig(Config):
+    """[time]: steps of dt (s, <= t_end) up to t_end (s); refine_events allows finer steps at events."""
+
+    t_end: Positive
+    dt: Positive = 0.1
+    refine_events: Flag = True
+
+    @model_validator(mode="after")
+    def _fits(self):
+        if self.dt > self.t_end:
+            raise field_error("dt", f"must be <= t_end = {self.t_end:g} s, got {self.dt:g}")
+        return self
+
+
+class SolverConfig(Config):
+    """[solver]: the quasistatic minimization and the fixed point of the frozen shape.
+
+    Attributes:
+        max_iter: L-BFGS iterations per outer iteration.
+        grad_tol: |dE/dX|_inf at convergence, relative to the scene's force scale (pN).
+        history: quasi-Newton memory.
+        max_outer: fixed-point (outer) iterations.
+        fixed_point_tol: largest move (nm) of a contact point at convergence.
+        coordinates: the unknowns, "control_points" (free xyz, the paper's) or "normal"
+            (normal displacements of the control points, simulation.coordinates).
+        reparametrize: move the parametrization towards the initial one (shape kept)
+            before every time step (simulation.remesh), with target "metric" (each
+            element's shape) or "area" (even area), iterations and fidelity.
+    """
+
+    max_iter: Count = 200
+    grad_tol: Positive = 1e-6
+    history: Count = 10
+    max_outer: Count = 10
+    fixed_point_tol: Positive = 1e-3
+    coordinates: choice("control_points", "normal") = "control_points"
+    reparametrize: Flag = False
+    reparametrize_target: choice(*REPARAMETRIZE_TARGETS) = "metric"
+    reparametrize_iter: Count = 10
+    reparametrize_fidelity: Positive = 1e4
+
+
+class OutputConfig(Config):
+    """[output]: checkpoint and mesh every so many steps, TensorBoard, figures."""
+
+    checkpoint_every: Count = 5
+    mesh_every: Count = 5
+    tensorboard: Flag = True
+    figures: Flag = True
+
+
+class FilamentsConfig(Config):
+    """[filaments]: the filament processes, each a table of positive numbers (format only)."""
+
+    polymerization: Optional[NumberTable] = None
+    branching: Optional[NumberTable] = None
+    capping: Optional[NumberTable] = None
+    untethering: Optional[NumberTable] = None
+
+    def to_dict(self) -> dict:
+        return {name: getattr(self, name).to_dict() for name in self.active}
+
+    @property
+    def active(self) -> tuple[str, ...]:
+        return tuple(name for name in FILAMENT_PROCESSES if getattr(self, name) is not None)
+

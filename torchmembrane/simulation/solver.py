@@ -1,0 +1,145 @@
+"""One quasistatic solve: the fixed point of the frozen shape with inner L-BFGS minimizations.
+
+:func:`solve` finds the local minimum near the current shape (paper sections 2-3.1).
+Its outer loop is the fixed point M* -> argmin E(M*)[.]: every outer iteration freezes
+M* (for Pull and Volume) and re-projects the contact points, then runs the inner
+optimizer from there.  The unknowns (``config.coordinates``, see
+simulation.coordinates) are re-based at every outer iteration, so their directions
+follow the shape; with :class:`~torchmembrane.optim.PreconditionedLBFGS` the
+preconditioner is built at the first outer iteration and again only after an inner
+solve that ran out of iterations, otherwise it is mapped to the re-based unknowns (a
+cheap sparse product and LU); the quasi-Newton memory starts afresh with it.  Every
+effect resets what it keeps per solve at its start (a friction's reference).  The
+solve stops when the largest gradient component is below ``grad_tol`` times the
+scene's force scale (the inner solve stops at half of it) and no contact point moved
+more than ``fixed_point_tol``.
+
+The optimizer is any closure-based torch optimizer over the unknowns' parameter:
+``torch.optim.LBFGS`` works through the same calls (without a preconditioner).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import torch
+
+from ..optim import PreconditionedLBFGS
+from .coordinates import ControlPointCoordinates, NormalCoordinates
+from .problem import QuasistaticProblem
+from .sections import SolverConfig
+
+COORDINATES = {"normal": NormalCoordinates, "control_points": ControlPointCoordinates}
+
+
+@dataclasses.dataclass
+class SolveSummary:
+    """Work and outcome of :func:`solve` (and of the re-solves after events)."""
+
+    converged: bool = False
+    reason: str = ""
+    outer_iterations: int = 0
+    iterations: int = 0
+    evaluations: int = 0
+    line_search_steps: int = 0
+    grad_norm: float = math.nan
+
+    def add(self, other: "SolveSummary") -> None:
+        self.converged, self.reason, self.grad_norm = other.converged, other.reason, other.grad_norm
+        for name in ("outer_iterations", "iterations", "evaluations", "line_search_steps"):
+            setattr(self, name, getattr(self, name) + getattr(other, name))
+
+
+def force_scale(problem: QuasistaticProblem) -> float:
+    """The largest force of the scene in pN, at least 1 pN: the largest of the effects' force scales."""
+    grid = problem.membrane.grid
+    return max([1.0] + [effect.force_scale(grid) for effect in problem.effects])
+
+
+def make_coordinates(problem: QuasistaticProblem, config: SolverConfig):
+    """The unknowns of ``config.coordinates`` over the problem's membrane."""
+    return COORDINATES[config.coordinates](problem.membrane)
+
+
+def make_optimizer(coordinates, config: SolverConfig) -> PreconditionedLBFGS:
+    """A PreconditionedLBFGS over ``coordinates.parameter`` with the config's memory and budget."""
+    return PreconditionedLBFGS([coordinates.parameter], history=config.history, max_iter=config.max_iter,
+                               grad_tol=1e-8)
+
+
+@dataclasses.dataclass
+class _Inner:
+    converged: bool
+    iterations: int
+    evaluations: int
+    line_search_steps: int
+
+
+def _inner_step(optimizer, closure, tol: float) -> _Inner:
+    """One inner minimization to |g|_inf <= tol with either optimizer; its work."""
+    group = optimizer.param_groups[0]
+    if isinstance(optimizer, PreconditionedLBFGS):
+        group["grad_tol_abs"] = tol
+        optimizer.step(closure)
+        res = optimizer.last_result
+        return _Inner(res.converged, res.iterations, res.evaluations, res.line_search_steps)
+    group["tolerance_grad"] = tol  # torch.optim.LBFGS: a closure that returns the loss alone
+    state = optimizer.state[group["params"][0]]
+    iters, evals = state.get("n_iter", 0), state.get("func_evals", 0)
+    optimizer.step(lambda: closure()[0])
+    state = optimizer.state[group["params"][0]]
+    done = state["n_iter"] - iters
+    return _Inner(done < group["max_iter"], done, state["func_evals"] - evals, 0)
+
+
+def solve(problem: QuasistaticProblem, optimizer, config: SolverConfig, coordinates=None) -> SolveSummary:
+    """Fixed-point iteration with inner minimizations (see the module docstring).
+
+    Args:
+        problem: the energy and its frozen state.
+        optimizer: a closure-based optimizer over ``coordinates.parameter``.
+        config: tolerances and budgets.
+        coordinates: the unknowns (:func:`make_coordinates`); default the control points.
+    """
+    out = SolveSummary()
+    tol = config.grad_tol * force_scale(problem)
+    coords = coordinates if coordinates is not None else ControlPointCoordinates(problem.membrane)
+    params = coords.parameter
+    problem.start_solve()
+
+    def closure():
+        return coords.closure(problem.closure)
+
+    preconditioned = hasattr(optimizer, "set_preconditioner")
+    hessian, inner, moved = None, None, math.inf
+    for outer in range(config.max_outer + 1):
+        moved = problem.freeze()
+        coords.rebase()
+        total, parts = closure()
+        out.evaluations += 1
+        grad = params.grad.abs().max().item()
+        out.grad_norm = grad
+        if not (math.isfinite(grad) and math.isfinite(float(total))):
+            bad = [name for name, value in parts.items() if not math.isfinite(float(value))]
+            raise FloatingPointError("the energy or its gradient is not finite at the start of an outer iteration"
+                                     + (f" (terms: {', '.join(bad)})" if bad else ""))
+        if grad <= tol and moved <= config.fixed_point_tol:
+            out.converged, out.reason = True, f"|g| = {grad:.2e} <= {tol:.2e} pN, contacts moved {moved:.1e} nm"
+            return out
+        if outer == config.max_outer:
+            break
+        if preconditioned:
+            if hessian is None or not inner.converged:  # rebuilt only when the last inner solve ran out of
+                hessian = problem.hessian()             # iterations; else re-mapped to the re-based unknowns
+            optimizer.set_preconditioner(hessian.factorize(params, reduction=coords.reduction()))
+        # the inner solve stops at half the outer tolerance, so that the re-freeze of the next outer
+        # iteration (which moves the gradient a little) still passes the outer test
+        inner = _inner_step(optimizer, closure, 0.5 * tol)
+        out.outer_iterations += 1
+        out.iterations += inner.iterations
+        out.evaluations += inner.evaluations
+        out.line_search_steps += inner.line_search_steps
+    out.converged = False
+    out.reason = (f"no convergence in {config.max_outer} outer iterations (|g| = {out.grad_norm:.2e} pN against "
+                  f"{tol:.2e}, contacts moved {moved:.1e} nm against {config.fixed_point_tol:.1e})")
+    return out

@@ -182,3 +182,22 @@ def test_an_unknown_effect_or_plugin_exits_2_and_writes_nothing(tmp_path):
     assert done.returncode == 2
     assert f"{scene}:1: plugins[0]: could not import" in done.stderr and "no such file" in done.stderr
     assert not (tmp_path / "out").exists()
+
+
+def test_the_readme_example_effect_registers_and_builds():
+    """The code block of the README's "Adding an effect" runs as printed and makes a working effect."""
+    import re
+
+    import torchmembrane as tm
+
+    readme = (HERE.parents[1] / "README.md").read_text()
+    section = readme[readme.index("## Adding an effect"):]
+    (code,) = re.findall(r"```python\n(.*?)```", section[: section.index("\n## ", 10)], flags=re.S)[:1]
+    exec(compile(code, "README.md", "exec", dont_inherit=True), {})  # not under this file's __future__ import
+    mem = tm.Membrane(5, 5, 100.0, 100.0, q=2)
+    with torch.no_grad():
+        mem.control_points[..., 2] += 3.0
+    problem = tm.QuasistaticProblem.of(mem, {"bending": {"mu_bend": 82.0}, "load": {"rho": 0.01}})
+    total, parts = problem()
+    assert float(parts["load"].detach()) == pytest.approx(0.01 * 3.0 * 100.0 * 100.0, rel=1e-12)
+    assert problem.hessian().matrix.shape == (3 * mem.grid.num_control,) * 2  # its blocks are the local ones

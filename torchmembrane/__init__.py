@@ -1,15 +1,45 @@
 """torchmembrane: cell membranes pushed and held by the cytoskeleton, in PyTorch.
 
-Public API (everything else is private machinery):
+The public API (everything else is private machinery):
 
-    Membrane, Geometry, LineSamples, ControlGrid, Obstacles, make_rule, energies, surfaces
+    the membrane      Membrane, Geometry, LineSamples, ControlGrid, Basis, PointBasis, make_rule,
+                      Obstacles, energies (the loss modules), surfaces (reference shapes)
+    scenes            Scene, load_scene, SceneError
+    running           build, Run, Simulation, simulate, run_scene, StepRecord, QuasistaticProblem
+    state             SimulationState
+    outputs           read_records, read_trajectory, membrane_at, render, save_meshes
+    effects           Effect, register_effect, EFFECTS, BuildContext, HessianShare, Config
+    processes         Process, Event, StepContext
+
+A new effect is an :class:`Effect` subclass with a pydantic :class:`Config`, registered with
+:func:`register_effect`; a scene switches it on with ``[effects.<name>]`` and, when the effect
+lives outside the package, names its module or file under ``plugins`` (README, "Adding an effect").
 """
 from . import energies, surfaces
-from .geometry.basis import ControlGrid
+from .config import Config, SceneError
+from .effects import EFFECTS, BuildContext, Effect, HessianShare, register_effect
+from .geometry.basis import Basis, ControlGrid, PointBasis
 from .geometry.quadrature import make_rule
 from .geometry.surface import Geometry
+from .io.figures import save_meshes
+from .io.records import read_records
+from .io.render import render
+from .io.trajectory import membrane_at, read_trajectory
 from .membrane import LineSamples, Membrane
 from .obstacles import Obstacles
+from .process import Event, Process, StepContext
+from .simulation.build import Run, build
+from .simulation.loop import Simulation, StepRecord, simulate
+from .simulation.problem import QuasistaticProblem
+from .simulation.runner import run_scene
+from .simulation.scene import Scene, load_scene
+from .simulation.state import SimulationState
 
-__all__ = ["ControlGrid", "Geometry", "LineSamples", "Membrane", "Obstacles", "energies", "make_rule", "surfaces"]
+__all__ = [
+    "Basis", "BuildContext", "Config", "ControlGrid", "EFFECTS", "Effect", "Event", "Geometry", "HessianShare",
+    "LineSamples", "Membrane", "Obstacles", "PointBasis", "Process", "QuasistaticProblem", "Run", "Scene",
+    "SceneError", "Simulation", "SimulationState", "StepContext", "StepRecord", "build", "energies", "load_scene",
+    "make_rule", "membrane_at", "read_records", "read_trajectory", "register_effect", "render", "run_scene",
+    "save_meshes", "simulate", "surfaces",
+]
 __version__ = "0.1.0"

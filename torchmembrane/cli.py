@@ -30,6 +30,7 @@ def _describe(scene_path: str) -> int:
           f"{mem.num_points} quadrature points, {len(scene.obstacles)} obstacles "
           f"({sum(o.tethered for o in scene.obstacles)} tethered)")
     print(f"  inputs computed: {', '.join(sorted(problem.requires)) or 'geometry only'}")
+    print(f"  processes: {', '.join(p.name for p in run.processes) or 'none'}")
     with torch.no_grad():
         problem.start_solve()
         problem.freeze()

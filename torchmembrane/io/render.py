@@ -1,26 +1,16 @@
 """Figures of a run folder: energies and solver work per step, obstacle forces, snapshots."""
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import matplotlib
 from matplotlib.figure import Figure  # the object API: no pyplot, no global backend switch
 
 from .figures import save_meshes
+from .records import read_records
 from .trajectory import membrane_at, read_trajectory, step_paths
 
 __all__ = ["membrane_at", "read_records", "render"]
-
-
-def read_records(folder: Path) -> list[dict]:
-    """The step records of a run folder (records.jsonl), last record per step wins (resumed runs)."""
-    by_step = {}
-    for line in (Path(folder) / "records.jsonl").read_text().splitlines():
-        if line.strip():
-            rec = json.loads(line)
-            by_step[rec["step"]] = rec
-    return [by_step[k] for k in sorted(by_step)]
 
 
 def render(folder: Path | str, snapshots: int = 6) -> list[Path]:

@@ -133,6 +133,43 @@ class PreconditionedLBFGS(torch.optim.Optimizer):
             r.add_(s * (a - b))  # tensor scalars: no device sync per pair
         return r
 
+    def _descent(self, g: torch.Tensor) -> tuple[torch.Tensor, float]:
+        """A descent direction and its slope g . d < 0: L-BFGS, else without memory, else -g."""
+        d = self._direction(g)
+        slope = torch.dot(g, d).item()
+        if not slope < 0:
+            self.reset()
+            d = self._direction(g)
+            slope = torch.dot(g, d).item()
+            if not slope < 0:
+                d, slope = -g, -torch.dot(g, g).item()
+        return d, slope
+
+    def _remember(self, s: torch.Tensor, y: torch.Tensor) -> None:
+        """Keep the pair (s, y) when s . y > 1e-10 |s| |y| (the curvature condition), the newest ``history``."""
+        sy = torch.dot(s, y).item()
+        if sy > 1e-10 * s.norm().item() * y.norm().item():
+            mem = self._memory
+            mem["s"].append(s)
+            mem["y"].append(y)
+            if len(mem["s"]) > self.param_groups[0]["history"]:
+                mem["s"].pop(0)
+                mem["y"].pop(0)
+
+    def _start(self, evaluate, x0: torch.Tensor) -> tuple[float, dict]:
+        """The objective and its parts at the start; a closure that raises restores x0 first."""
+        try:
+            f, parts0 = evaluate()
+        except Exception:
+            self._assign(x0)
+            raise
+        if not math.isfinite(f):
+            raise FloatingPointError(
+                "the objective is not finite at the starting point"
+                + (f" (terms: {', '.join(k for k, v in parts0.items() if not math.isfinite(v))})" if parts0 else "")
+            )
+        return f, parts0
+
     # ----------------------------------------------------------- step
     @torch.no_grad()
     def step(self, closure) -> torch.Tensor:
@@ -159,16 +196,7 @@ class PreconditionedLBFGS(torch.optim.Optimizer):
             return float(loss), {k: float(v) for k, v in parts.items()}
 
         x0 = self._gather()
-        try:
-            f, parts0 = evaluate()
-        except Exception:
-            self._assign(x0)
-            raise
-        if not math.isfinite(f):
-            raise FloatingPointError(
-                "the objective is not finite at the starting point"
-                + (f" (terms: {', '.join(k for k, v in parts0.items() if not math.isfinite(v))})" if parts0 else "")
-            )
+        f, parts0 = self._start(evaluate, x0)
         g = self._gather_grad()
         loss = counts["loss"]  # the loss tensor at the current point x, beside f
         f_start, parts = f, parts0
@@ -190,15 +218,7 @@ class PreconditionedLBFGS(torch.optim.Optimizer):
         small_changes = 0
         x = x0
         for it in range(1, group["max_iter"] + 1):
-            d = self._direction(g)
-            slope = torch.dot(g, d).item()
-            if not slope < 0:
-                self.reset()
-                d = self._direction(g)
-                slope = torch.dot(g, d).item()
-                if not slope < 0:
-                    d, slope = -g, -torch.dot(g, g).item()
-
+            d, slope = self._descent(g)
             trial = {}
 
             def phi(t):
@@ -222,15 +242,7 @@ class PreconditionedLBFGS(torch.optim.Optimizer):
             parts = trial["parts"]
             g_new = self._gather_grad()
             s = ls.step * d
-            y = g_new - g
-            sy = torch.dot(s, y).item()
-            if sy > 1e-10 * s.norm().item() * y.norm().item():
-                mem = self._memory
-                mem["s"].append(s)
-                mem["y"].append(y)
-                if len(mem["s"]) > group["history"]:
-                    mem["s"].pop(0)
-                    mem["y"].pop(0)
+            self._remember(s, g_new - g)
             change = abs(ls.value - f)
             x, f, g, loss = x + s, ls.value, g_new, trial["loss"]
             result["iterations"] = it

@@ -28,7 +28,7 @@ import torch
 from tqdm import tqdm
 
 from ..io.checkpoint import _write_atomic, load_latest_checkpoint, write_json_atomic
-from ..io.render import read_records
+from ..io.records import read_records
 from ..io.trajectory import read_trajectory, write_membrane_spec
 from ..io.writers import CheckpointWriter, MeshWriter, RecordsWriter, TensorBoardWriter, TrajectoryWriter
 from .build import build

@@ -205,3 +205,16 @@ def test_write_json_atomic(tmp_path):
     # a failed write keeps the old file and leaves nothing behind
     assert json.loads(path.read_text())["a"] == 1.5
     assert _names(tmp_path) == ["summary.json"]
+
+
+def test_a_cut_off_last_record_is_left_out_with_a_warning(tmp_path):
+    from torchmembrane.io.records import read_records
+
+    path = tmp_path / "records.jsonl"
+    path.write_text('{"step": 0, "x": 1}\n{"step": 1, "x": 2}\n{"step": 1, "x": 3}\n{"step": 2, "x"')
+    with pytest.warns(RuntimeWarning, match=r"records.jsonl:4: a cut-off record is left out"):
+        records = read_records(tmp_path)
+    assert records == [{"step": 0, "x": 1}, {"step": 1, "x": 3}]  # the last record of a step wins
+    path.write_text('{"step": 0}\n{"step": \n{"step": 2}\n')
+    with pytest.raises(ValueError, match=r"records.jsonl:2: not a JSON record"):
+        read_records(tmp_path)

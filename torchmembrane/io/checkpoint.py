@@ -47,7 +47,7 @@ def _fsync_directory(directory: Path) -> None:
         os.close(fd)
 
 
-def _write_atomic(path: Path, data: bytes, temp_prefix: str) -> None:
+def write_bytes_atomic(path: Path, data: bytes, temp_prefix: str) -> None:
     """Write ``data`` to ``path`` via a fsynced temporary file in the same directory and a rename."""
     fd, temp = tempfile.mkstemp(dir=path.parent, prefix=temp_prefix, suffix=_TEMP_SUFFIX)
     try:
@@ -79,7 +79,7 @@ def write_json_atomic(path: str | Path, obj, *, indent: int = 2) -> Path:
         raise TypeError(f"{type(value).__name__} is not JSON serializable")
 
     text = json.dumps(obj, indent=indent, allow_nan=False, default=default) + "\n"
-    _write_atomic(path, text.encode("utf-8"), f".{path.name}.")
+    write_bytes_atomic(path, text.encode("utf-8"), f".{path.name}.")
     return path
 
 
@@ -140,8 +140,8 @@ def save_checkpoint(directory: str | Path, step: int, payload: dict, *, keep: in
     # replacing a step: uncommit it first, so a crash in between leaves it invalid, not mismatched
     with contextlib.suppress(OSError):
         checksum.unlink()
-    _write_atomic(path, data, _TEMP_PREFIX)
-    _write_atomic(checksum, f"{digest}  {path.name}\n".encode("ascii"), _TEMP_PREFIX)
+    write_bytes_atomic(path, data, _TEMP_PREFIX)
+    write_bytes_atomic(checksum, f"{digest}  {path.name}\n".encode("ascii"), _TEMP_PREFIX)
     if keep is not None:
         for _, old in list_checkpoints(directory)[:-keep]:
             for victim in (_checksum_path(old), old):

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import torch
 
-from .checkpoint import _write_atomic, write_json_atomic
+from .checkpoint import write_bytes_atomic, write_json_atomic
 
 _STEP = re.compile(r"^step_(\d+)\.pt$")
 
@@ -36,7 +36,7 @@ def write_step(folder: Path | str, step: int, time: float, control_points: torch
     buffer = io.BytesIO()
     torch.save({"step": step, "time": time, "control_points": control_points.detach().cpu().clone(),
                 "obstacles": obstacles}, buffer)
-    _write_atomic(path, buffer.getvalue(), ".step_")
+    write_bytes_atomic(path, buffer.getvalue(), ".step_")
     return path
 
 

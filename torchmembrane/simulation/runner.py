@@ -27,7 +27,7 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from ..io.checkpoint import _write_atomic, load_latest_checkpoint, write_json_atomic
+from ..io.checkpoint import write_bytes_atomic, load_latest_checkpoint, write_json_atomic
 from ..io.records import read_records
 from ..io.trajectory import read_trajectory, write_membrane_spec
 from ..io.writers import CheckpointWriter, MeshWriter, RecordsWriter, TensorBoardWriter, TrajectoryWriter
@@ -56,7 +56,7 @@ def _resume(sim: Simulation, out: Path) -> bool:
     sim.restore(state)
     path = out / "records.jsonl"
     kept = [r for r in read_records(out) if r["step"] <= state.step] if path.exists() else []
-    _write_atomic(path, "".join(json.dumps(r) + "\n" for r in kept).encode(), ".records.")
+    write_bytes_atomic(path, "".join(json.dumps(r) + "\n" for r in kept).encode(), ".records.")
     return True
 
 

@@ -13,7 +13,9 @@ checkpoints, meshes/step_*.ply, figures/) and, from this script,
                        hausdorff_t0_final (nm), wall_time (s); the median surface distances
                        median_distance_t0_t2 and median_distance_t0_final (nm) beside the
                        Hausdorff (largest) ones
-    figures/fig6.png   six snapshots like Fig. 6 (t = 0, 0.5, 1, 2, 2.5 s and just after the rupture)
+    figures/fig6.png   six snapshots like Fig. 6 (t = 0, 0.5, 1, 2, 2.5 s and just after the rupture), one
+                       shared colour scale of H, all obstacles (bronze tethered, silver broken) and
+                       beside each the y-z section at x = x_max/2 (dashed: at x = 0)
     figures/hysteresis.png   force on the central obstacle against its displacement
     meshes/fig6_*.ply  the six snapshots with the obstacles as small spheres (trimesh)
 """
@@ -30,7 +32,7 @@ import trimesh
 from matplotlib.figure import Figure
 
 from torchmembrane.io.checkpoint import write_json_atomic
-from torchmembrane.io.figures import save_meshes
+from torchmembrane.io.figures import save_meshes, section
 from torchmembrane.io.render import membrane_at, read_records, render
 from torchmembrane.simulation import analysis
 from torchmembrane.simulation.runner import run_scene
@@ -140,15 +142,20 @@ def write_figures_and_meshes(out: Path) -> list[Path]:
     records = read_records(out)
     traj = torch.load(out / "trajectory.pt")
     picks = snapshot_steps(records)
-    meshes, obstacles, paths = {}, {}, []
+    meshes, obstacles, tethered, sections, paths = {}, {}, {}, {}, []
     for title, k in picks.items():
         membrane = membrane_at(out, k)
         meshes[title] = membrane.to_trimesh()
-        obstacles[title] = traj["obstacles"][k].numpy()
+        obstacles[title] = traj["obstacles"][k].double().numpy()  # (M, 3): all obstacles at step k
+        tethered[title] = traj["tethered"][k].numpy()  # (M,)
+        # (K, 3) profiles along s1 = x_max/2 (through the central obstacle) and s1 = 0 (the period's edge)
+        sections[title] = {"x = x_max/2": section(membrane), "x = 0": section(membrane, 0.0)}
         path = out / "meshes" / f"fig6_{title[0]}.ply"
-        mesh_with_obstacles(membrane, traj["obstacles"][k].numpy(), traj["tethered"][k].numpy()).export(path)
+        mesh_with_obstacles(membrane, obstacles[title], tethered[title]).export(path)
         paths.append(path)
-    paths.append(save_meshes(out / "figures" / "fig6.png", meshes, obstacles, view=(15, -20), ncols=3))
+    paths.append(save_meshes(out / "figures" / "fig6.png", meshes, obstacles, view=(15, -20), ncols=2,
+                             tethered=tethered, sections=sections, shared_scale=True, color_quantile=0.995,
+                             section_title="y-z section at x = x_max/2"))
     paths.append(hysteresis_figure(records, out / "figures" / "hysteresis.png"))
     return paths
 

@@ -218,3 +218,21 @@ def test_a_cut_off_last_record_is_left_out_with_a_warning(tmp_path):
     path.write_text('{"step": 0}\n{"step": \n{"step": 2}\n')
     with pytest.raises(ValueError, match=r"records.jsonl:2: not a JSON record"):
         read_records(tmp_path)
+
+
+@pytest.mark.skipif(os.name != "posix", reason="POSIX permission bits")
+@pytest.mark.parametrize("umask", [0o022, 0o027])
+def test_atomic_files_get_the_usual_permissions(tmp_path, umask):
+    old = os.umask(umask)
+    try:
+        plain = tmp_path / "plain.txt"
+        plain.write_text("x")
+        summary = write_json_atomic(tmp_path / "summary.json", {"ok": True})
+        saved = save_checkpoint(tmp_path / "checkpoints", 3, _payload(3))
+    finally:
+        os.umask(old)
+    expected = 0o666 & ~umask
+    assert plain.stat().st_mode & 0o777 == expected
+    for path in (summary, saved, saved.with_name(saved.name + ".sha256")):
+        assert path.stat().st_mode & 0o777 == expected, path
+    assert not list((tmp_path / "checkpoints").glob(".checkpoint_*"))

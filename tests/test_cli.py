@@ -51,7 +51,9 @@ def test_describe_prints_active_terms_and_sizes():
     run = build(load_scene(MINIMAL))
     assert f"{run.membrane.grid.num_control} control points" in text
     assert f"{run.membrane.num_points} quadrature points" in text
-    assert "1 obstacles (0 tethered)" in text
+    assert "1 obstacle (0 tethered)" in text and "dtype = float64" in text
+    assert "the relaxation (step 0) and 10 steps, 11 records" in text  # t_end = 1 s in steps of 0.1 s
+    assert "target_area=160000)" in text  # not 160000.00000000058
     table = {line.split()[0]: line.split() for line in text.splitlines()[4:] if line.strip()}
     for name in ("bending", "area", "push", "volume", "rear", "friction"):
         assert name in table, name

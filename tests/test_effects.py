@@ -4,6 +4,7 @@ from __future__ import annotations
 import collections
 import copy
 import tomllib
+import warnings
 from pathlib import Path
 
 import pytest
@@ -95,7 +96,9 @@ def test_effect_switched_off_is_not_built_or_evaluated(calls, effect):
     cls, name, only_inputs = EFFECTS[effect]
     scene = Scene.from_dict(minimal_dict(without=effect))
     assert effect not in scene.effects.active
-    run = build(scene)
+    with warnings.catch_warnings():  # without push, the obstacle is warned about as unused
+        warnings.simplefilter("ignore" if effect == "push" else "error")
+        run = build(scene)
     problem = run.problem
     assert name not in problem.energy.terms
     assert not any(isinstance(t, cls) for t in problem.energy.terms.values())
@@ -123,7 +126,9 @@ def test_effect_switched_off_is_not_built_or_evaluated(calls, effect):
 def test_parts_do_not_depend_on_the_other_terms():
     """At the initial shape each named part is the same whether or not another effect is on."""
     def parts_of(data):
-        problem = build(Scene.from_dict(data)).problem
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # the scene without push keeps its (unused) obstacle
+            problem = build(Scene.from_dict(data)).problem
         problem.start_solve()
         problem.freeze()
         with torch.no_grad():

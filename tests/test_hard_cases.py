@@ -207,7 +207,8 @@ def test_zero_gradient_on_a_flat_sheet_returns_at_once():
 
 # ---------------------------------------------------------------------- 4. no or far obstacles
 def test_no_obstacles_flat_sheet_is_a_minimum():
-    run = build(minimal_scene(push=None, volume=None))
+    with pytest.warns(UserWarning, match="no effect reads them"):  # the obstacle stays, the push is off
+        run = build(minimal_scene(push=None, volume=None))
     summary = relax(run)
     assert summary.converged and summary.outer_iterations == 0, summary.reason
     total, _ = run.problem()
@@ -229,7 +230,8 @@ def test_obstacles_far_from_the_membrane_exert_no_force():
     far = [{"position": [200.0, 200.0, -1e4], "tethered": False},
            {"position": [0.0, 100.0, -1e4], "tethered": False},
            {"position": [123.0, 1e4, -1e4], "tethered": False}]
-    run = build(minimal_scene(volume=None, obstacles=far))
+    with pytest.warns(UserWarning, match=r"obstacles\[2\]: y = 10000 nm lies outside"):
+        run = build(minimal_scene(volume=None, obstacles=far))
     start = run.membrane.control_points.detach().clone()
     summary = relax(run)
     assert summary.converged and summary.iterations == 0, summary.reason  # the first freeze counts one outer pass

@@ -310,3 +310,35 @@ def test_sheared_parametrization_gives_the_same_curvature():
     assert (geo.mean_curvature - exact).abs().max() / exact.abs().max() < 5e-3
     value = (geo.mean_curvature**2 * geo.weights).sum().item()
     assert abs(value / sheet.willmore - 1) < 5e-5
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+def test_half_precision_is_refused(dtype):
+    with pytest.raises(ValueError, match=rf"dtype must be torch.float32 or torch.float64, got {dtype}"):
+        tm.Membrane(5, 4, 400.0, 400.0, dtype=dtype)
+    mem = tm.Membrane(5, 4, 400.0, 400.0)
+    for convert in (lambda m: m.to(dtype), lambda m: m.to(torch.device("cpu"), dtype), lambda m: m.type(dtype)):
+        with pytest.raises(ValueError, match="half precision cannot hold the geometry"):
+            convert(mem)
+    with pytest.raises(ValueError, match="half precision"):
+        mem.half() if dtype == torch.float16 else mem.bfloat16()
+    assert mem.control_points.dtype == torch.float64 and mem.basis.phi.dtype == torch.float64  # nothing converted
+    assert mem.float().control_points.dtype == torch.float32
+    with pytest.raises(ValueError, match="half precision"):
+        mem.like(mem.control_points.detach().to(dtype))
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf")])
+def test_non_finite_control_points_are_refused_where_they_come_in(bad):
+    mem = tm.Membrane(5, 4, 100.0, 100.0)
+    control = mem.control_points.detach().clone()
+    control[1, 2, 2] = bad
+    with pytest.raises(ValueError, match="control_points contains NaN or infinite values"):
+        mem.like(control)
+    before = mem.control_points.detach().clone()
+    with pytest.raises(ValueError, match="state dict's control_points contains NaN or infinite"):
+        mem.load_state_dict({"control_points": control})
+    torch.testing.assert_close(mem.control_points.detach(), before, rtol=0, atol=0)  # left as it was
+    holder = torch.nn.ModuleDict({"membrane": mem})
+    with pytest.raises(ValueError, match=r"membrane\.control_points contains NaN"):
+        holder.load_state_dict({"membrane.control_points": control})

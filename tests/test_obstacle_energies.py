@@ -385,3 +385,15 @@ def test_bad_inputs_name_what_is_missing_or_wrong():
         Volume(1.0)(EnergyInputs(geometry=geo, frozen_geometry=tm.Membrane(5, 5, X_MAX, 80.0, q=3)()))
     with pytest.raises(ValueError, match="RearBoundary needs EnergyInputs.boundary"):
         RearBoundary(1.0)(EnergyInputs(geometry=geo))
+
+
+@pytest.mark.parametrize("current_dtype, frozen_dtype", [(torch.float32, torch.float64), (torch.float64, torch.float32)])
+def test_pull_and_volume_refuse_a_frozen_shape_of_another_dtype(current_dtype, frozen_dtype):
+    current = tm.Membrane(5, 5, X_MAX, 80.0, q=2, dtype=current_dtype)
+    frozen = tm.Membrane(5, 5, X_MAX, 80.0, q=2, dtype=frozen_dtype)
+    with torch.no_grad():
+        frozen_geo, frozen_line = frozen(), frozen.boundary()
+    with pytest.raises(TypeError, match=rf"Volume: the current geometries are {current_dtype} but the frozen ones {frozen_dtype}"):
+        Volume(0.1)(EnergyInputs(geometry=current(), frozen_geometry=frozen_geo))
+    with pytest.raises(TypeError, match=rf"Pull: the current boundaries are {current_dtype} but the frozen ones {frozen_dtype}"):
+        Pull(0.1)(EnergyInputs(geometry=current(), boundary=current.boundary(), frozen_boundary=frozen_line))

@@ -25,9 +25,20 @@ def finite_real(name: str, value) -> float:
     return float(value)
 
 
+#: the dtypes the geometry is computed in; half precision overflows (an area of inf)
+SUPPORTED_DTYPES = (torch.float32, torch.float64)
+
+
 def float_dtype(name: str, dtype) -> torch.dtype:
+    """torch.float32 or torch.float64: TypeError for a non-float, ValueError for half precision."""
     if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
         raise TypeError(f"{name} must be a floating-point torch.dtype, got {dtype!r}")
+    if dtype not in SUPPORTED_DTYPES:
+        raise ValueError(
+            f"{name} must be torch.float32 or torch.float64, got {dtype}: half precision cannot hold "
+            "the geometry (float16 overflows past 65504, so a sheet of 400 nm x 400 nm has an area of inf; "
+            "bfloat16 keeps 3 significant digits)"
+        )
     return dtype
 
 

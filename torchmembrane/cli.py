@@ -1,41 +1,115 @@
 """The torchmembrane command line: run, describe, render, export.
 
-    torchmembrane run SCENE --out DIR [--resume] [--device cpu|cuda]
+    torchmembrane run SCENE --out DIR [--resume | --overwrite] [--device cpu|cuda] [--threads N]
     torchmembrane describe SCENE
     torchmembrane render DIR
-    torchmembrane export DIR --format ply|obj|stl
+    torchmembrane export DIR [--format ply|obj|stl] [--dir TARGET]
+    torchmembrane --version            (also: python -m torchmembrane ...)
+
+stdout carries only the result (the run's JSON summary, the paths written); messages,
+warnings and the progress bar go to stderr.  Exit codes:
+
+    0    done
+    1    the run failed (a non-finite energy, a disk that is full or read-only, ...)
+    2    bad input: the scene, the arguments, or a run folder that cannot be used as asked
+    3    the run finished, but some steps did not converge (listed on stderr)
+    130  stopped by SIGINT, 143 by SIGTERM: checkpointed; the message says how to resume
 """
 from __future__ import annotations
 
 import argparse
+import json
+import signal
 import sys
-import time
+import warnings
 from pathlib import Path
 
+EXIT_FAILED, EXIT_BAD_INPUT, EXIT_UNCONVERGED = 1, 2, 3
 
-def _describe(scene_path: str) -> int:
+
+class UsageError(ValueError):
+    """A command-line argument that cannot work (exit 2)."""
+
+
+def _device(name: str | None):
+    """The torch device of ``--device``, refused with a clear message when it is not there."""
+    import torch
+
+    if name is None:
+        return None
+    try:
+        device = torch.device(name)
+    except (RuntimeError, ValueError):
+        raise UsageError(f"--device {name!r} is not a torch device (for example cpu, cuda, cuda:1)") from None
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            raise UsageError(f"--device {name}: CUDA is not available here (torch {torch.__version__})")
+        if device.index is not None and device.index >= torch.cuda.device_count():
+            raise UsageError(f"--device {name}: there are only {torch.cuda.device_count()} CUDA devices")
+    elif device.type == "mps" and not torch.backends.mps.is_available():
+        raise UsageError(f"--device {name}: MPS is not available here")
+    elif device.type not in ("cpu", "cuda", "mps"):
+        raise UsageError(f"--device {name}: only cpu, cuda and mps are supported")
+    return device
+
+
+def _load(path: str):
+    from .simulation.scene import load_scene
+
+    return load_scene(path)
+
+
+def _plural(n: int, word: str) -> str:
+    return f"{n} {word}" + ("" if n == 1 else "s")
+
+
+def _describe_scene(scene, run) -> list[str]:
+    """The lines of ``describe`` about the scene: grid, sizes, obstacles, time and solver."""
+    m, mem, s = scene.membrane, run.membrane, scene.solver
+    order = f", order = {m.order}" if m.rule == "gauss" else ""
+    unknowns = mem.grid.num_control * (1 if s.coordinates == "normal" else 3)
+    lines = [f"  membrane: n1 = {m.n1}, n2 = {m.n2}, x_max = {m.x_max:g} nm, L2 = {m.L2:g} nm, "
+             f"rule = {m.rule}, q = {m.q}{order}, dtype = {scene.dtype}",
+             f"  sizes: {mem.grid.num_control} control points ({unknowns} unknowns, {s.coordinates}), "
+             f"{mem.num_points} quadrature points, {_plural(len(scene.obstacles), 'obstacle')} "
+             f"({sum(o.tethered for o in scene.obstacles)} tethered)"]
+    for i, o in enumerate(scene.obstacles):
+        motion = "fixed" if o.motion.kind == "fixed" else ", ".join(
+            f"from {t:g} s at {list(v)} nm/s" for t, v in zip(o.motion.times, o.motion.velocities))
+        own = f", f_max = {o.f_max:g} pN" if o.f_max is not None else ""
+        lines.append(f"    obstacle {i}: at {list(o.position)} nm, {'tethered' if o.tethered else 'free'}{own}; {motion}")
+    if scene.time is not None:
+        steps = int(round(scene.time.t_end / scene.time.dt))
+        lines.append(f"  time: dt = {scene.time.dt:g} s, t_end = {scene.time.t_end:g} s: the relaxation (step 0) "
+                     f"and {_plural(steps, 'step')}, {steps + 1} records (more where events refine a step)")
+    lines.append(f"  solver: grad_tol = {s.grad_tol:g} of the force scale, max_iter = {s.max_iter}, "
+                 f"max_outer = {s.max_outer}, fixed_point_tol = {s.fixed_point_tol:g} nm, "
+                 f"reparametrize = {str(s.reparametrize).lower()}")
+    return lines
+
+
+def _describe(args) -> int:
+    import time
+
     import torch
 
     from .simulation.build import build
-    from .simulation.scene import load_scene
+    from .simulation.solver import force_scale
 
-    scene = load_scene(scene_path)
+    scene = _load(args.scene)
     run = build(scene)
-    mem, problem = run.membrane, run.problem
-    m = scene.membrane
-    print(f"scene {scene.name!r} ({scene_path})")
-    print(f"  membrane: n1 = {m.n1}, n2 = {m.n2}, x_max = {m.x_max} nm, L2 = {m.L2} nm, rule = {m.rule}, q = {m.q}")
-    unknowns = mem.grid.num_control * (1 if scene.solver.coordinates == "normal" else 3)
-    print(f"  sizes: {mem.grid.num_control} control points ({unknowns} unknowns, {scene.solver.coordinates}), "
-          f"{mem.num_points} quadrature points, {len(scene.obstacles)} obstacles "
-          f"({sum(o.tethered for o in scene.obstacles)} tethered)")
+    problem = run.problem
+    print(f"scene {scene.name!r} ({args.scene})")
+    for line in _describe_scene(scene, run):
+        print(line)
+    print(f"  force scale: {force_scale(problem):.4g} pN; tolerance {scene.solver.grad_tol * force_scale(problem):.3g} pN")
     print(f"  inputs computed: {', '.join(sorted(problem.requires)) or 'geometry only'}")
     print(f"  processes: {', '.join(p.name for p in run.processes) or 'none'}")
     with torch.no_grad():
         problem.start_solve()
         problem.freeze()
         start = time.perf_counter()
-        geo = mem()
+        geo = run.membrane()
         t_geo = time.perf_counter() - start
         inputs = problem.inputs(geo)
         print(f"  {'term':12s} {'value (pN nm)':>16s} {'time (ms)':>10s}")
@@ -44,81 +118,123 @@ def _describe(scene_path: str) -> int:
             start = time.perf_counter()
             value = term(inputs)
             print(f"  {name:12s} {float(value):16.6g} {1e3 * (time.perf_counter() - start):10.2f}   {term!r}")
-    if scene.time is not None:
-        print(f"  time: dt = {scene.time.dt} s, t_end = {scene.time.t_end} s, "
-              f"{int(round(scene.time.t_end / scene.time.dt))} steps")
     return 0
 
 
-def _export(folder: str, fmt: str) -> int:
-    import trimesh
+def _run(args) -> int:
+    import torch
 
-    folder = Path(folder)
-    meshes = sorted((folder / "meshes").glob("step_*.ply"))
-    if not meshes:
-        print(f"no meshes in {folder / 'meshes'}", file=sys.stderr)
-        return 1
-    target = folder / "export"
-    target.mkdir(exist_ok=True)
-    for path in meshes:
-        trimesh.load(path, process=False).export(target / f"{path.stem}.{fmt}")
-    print(f"wrote {len(meshes)} {fmt} files to {target}")
+    from .io.render import render
+    from .simulation.runner import run_scene
+
+    scene = _load(args.scene)  # validated before anything is written
+    device = _device(args.device)
+    torch.set_num_threads(args.threads)
+    summary = run_scene(scene, args.out, resume=args.resume, overwrite=args.overwrite, device=device,
+                        progress=not args.no_progress)
+    if summary.get("stopped"):
+        print(json.dumps(summary, indent=2))
+        print(f"stopped by {summary['signal']} after step {summary['step']} (t = {summary['time']:g} s), "
+              f"checkpointed; continue with: torchmembrane run {args.scene} --out {args.out} --resume",
+              file=sys.stderr)
+        return 128 + int(signal.Signals[summary["signal"]]) if summary["signal"] else EXIT_FAILED
+    if scene.output.figures:
+        render(args.out)
+    print(json.dumps(summary, indent=2))
+    bad = summary["unconverged_steps"]
+    if bad:
+        print(f"error: {len(bad)} of {summary['steps']} steps did not converge: steps {bad} "
+              f"(records.jsonl has each step's reason); the results are in {args.out}", file=sys.stderr)
+        return EXIT_UNCONVERGED
     return 0
+
+
+def _render(args) -> int:
+    from .io.render import render
+
+    folder = Path(args.folder)
+    if not (folder / "records.jsonl").is_file():
+        raise UsageError(f"{folder} is not a run folder (it has no records.jsonl)")
+    for path in render(folder):
+        print(path)
+    return 0
+
+
+def _export(args) -> int:
+    from .io.export import export_meshes
+
+    folder = Path(args.folder)
+    if not (folder / "meshes").is_dir():
+        raise UsageError(f"{folder} is not a run folder with meshes (it has no meshes/)")
+    for path in export_meshes(folder, args.format, args.dir):
+        print(path)
+    return 0
+
+
+def _parser() -> argparse.ArgumentParser:
+    from . import __version__
+
+    parser = argparse.ArgumentParser(prog="torchmembrane", description="Cell membranes pushed and held by the "
+                                     "cytoskeleton.", epilog="Exit codes: 0 done, 1 failed, 2 bad input, 3 steps "
+                                     "that did not converge, 130/143 stopped by SIGINT/SIGTERM.")
+    parser.add_argument("--version", action="version", version=f"torchmembrane {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("run", help="run a scene into a run folder")
+    p.add_argument("scene", help="the scene file (TOML, see docs/scenes.md)")
+    p.add_argument("--out", required=True, help="the run folder (one run per folder)")
+    again = p.add_mutually_exclusive_group()
+    again.add_argument("--resume", action="store_true", help="continue from the folder's newest valid checkpoint")
+    again.add_argument("--overwrite", action="store_true", help="clear a folder that holds another run first")
+    p.add_argument("--device", default=None, help="torch device, e.g. cpu or cuda")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--threads", type=int, default=1,
+                   help="CPU threads of torch (default 1: faster than 2 for the shipped scenes, see README)")
+    p = sub.add_parser("describe", help="print the scene: sizes, obstacles, solver, the cost of each term")
+    p.add_argument("scene", help="the scene file (TOML)")
+    p = sub.add_parser("render", help="figures from a run folder")
+    p.add_argument("folder", help="a run folder written by torchmembrane run")
+    p = sub.add_parser("export", help="convert a run folder's meshes (ply keeps the vertex attributes)")
+    p.add_argument("folder", help="a run folder written by torchmembrane run")
+    p.add_argument("--format", choices=("ply", "obj", "stl"), default="ply")
+    p.add_argument("--dir", default=None, help="the output folder (default FOLDER/export)")
+    return parser
+
+
+def _warning(message, category, filename, lineno, file=None, line=None) -> str:
+    return f"warning: {message}\n"
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="torchmembrane", description="Cell membranes pushed and held by the cytoskeleton.")
-    sub = parser.add_subparsers(dest="command", required=True)
-    p = sub.add_parser("run", help="run a scene into a run folder")
-    p.add_argument("scene")
-    p.add_argument("--out", required=True)
-    p.add_argument("--resume", action="store_true", help="continue from the newest valid checkpoint")
-    p.add_argument("--device", default=None, help="torch device, e.g. cpu or cuda")
-    p.add_argument("--no-progress", action="store_true")
-    p.add_argument("--threads", type=int, default=1,
-                   help="CPU threads of torch (default 1: faster than 2 for the shipped scenes, see README)")
-    p = sub.add_parser("describe", help="print the active terms, sizes and the cost of each term")
-    p.add_argument("scene")
-    p = sub.add_parser("render", help="figures from a run folder")
-    p.add_argument("folder")
-    p = sub.add_parser("export", help="convert a run folder's meshes")
-    p.add_argument("folder")
-    p.add_argument("--format", choices=("ply", "obj", "stl"), default="ply")
+    parser = _parser()
     args = parser.parse_args(argv)
     if getattr(args, "threads", 1) < 1:
         parser.error(f"--threads must be >= 1, got {args.threads}")
+    from .config import SceneError
+    from .simulation.runner import RunFolderError
+    from .simulation.scene import in_file
 
-    from .simulation.scene import SceneError
-
+    warnings.formatwarning = _warning
+    commands = {"run": _run, "describe": _describe, "render": _render, "export": _export}
     try:
-        if args.command == "run":
-            import json
-
-            import torch
-
-            from .io.render import render
-            from .simulation.runner import run_scene
-            from .simulation.scene import load_scene
-
-            scene = load_scene(args.scene)  # validated before anything is written
-            torch.set_num_threads(args.threads)
-            summary = run_scene(scene, args.out, resume=args.resume, device=args.device, progress=not args.no_progress)
-            if not summary.get("stopped"):
-                render(args.out)
-            print(json.dumps(summary, indent=2))
-            return 0
-        if args.command == "describe":
-            return _describe(args.scene)
-        if args.command == "render":
-            from .io.render import render
-
-            for path in render(args.folder):
-                print(path)
-            return 0
-        return _export(args.folder, args.format)
+        return commands[args.command](args)
     except SceneError as err:
+        print(f"error: {in_file(err, args.scene) if hasattr(args, 'scene') else err}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except (UsageError, RunFolderError) as err:
         print(f"error: {err}", file=sys.stderr)
-        return 2
+        return EXIT_BAD_INPUT
+    except FloatingPointError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return EXIT_FAILED
+    except OSError as err:
+        where = f"{err.filename}: " if err.filename else ""
+        hint = ("; what was checkpointed is kept: make room (or fix the permissions) and continue with --resume"
+                if args.command == "run" else "")
+        print(f"error: {where}{err.strerror or err}{hint}", file=sys.stderr)
+        return EXIT_FAILED
+    except KeyboardInterrupt:
+        print("error: interrupted before the run started; nothing was written", file=sys.stderr)
+        return 128 + signal.SIGINT
 
 
 if __name__ == "__main__":

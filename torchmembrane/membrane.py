@@ -68,7 +68,11 @@ class Membrane(nn.Module):
             ``"gauss"`` (collapsed Gauss with ``order`` x ``order`` points on each).
         order: points per direction of the ``"gauss"`` rule.
         control_points: (n1 - 1, n2 + 2, 3) initial X; default the flat sheet (s1, s2, 0).
-        dtype, device: of the parameter and buffers (float64 by default).
+            NaN or infinite entries are refused here, in :meth:`like` and in
+            ``load_state_dict``; ``forward()`` does not check them (that would cost a
+            host synchronisation per evaluation), the solver reports non-finite energies.
+        dtype, device: of the parameter and buffers: torch.float64 (the default) or
+            torch.float32; half precision is refused, here and in ``.to()``.
         backend: ``"element"`` (gather 12 control points per triangle and a small dense
             product; the default) or ``"sparse"`` (the stacked sparse basis matrix).
     """
@@ -138,7 +142,18 @@ class Membrane(nn.Module):
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
         for name in _LEGACY_BUFFERS:  # derived from grid and rule: rebuilt, never loaded
             state_dict.pop(prefix + name, None)
+        control = state_dict.get(prefix + "control_points")
+        if isinstance(control, torch.Tensor) and control.is_floating_point() and not torch.isfinite(control).all():
+            raise ValueError(f"the state dict's {prefix}control_points contains NaN or infinite values")
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+    def _apply(self, fn, recurse=True):
+        # .to(dtype), .half(), .bfloat16() and the like: refuse a dtype the geometry cannot use
+        # before anything is converted (one probe of an empty tensor per call, not per evaluation)
+        probe = fn(torch.empty(0, dtype=self.control_points.dtype, device=self.control_points.device))
+        if isinstance(probe, torch.Tensor) and probe.is_floating_point():
+            _checks.float_dtype("dtype", probe.dtype)
+        return super()._apply(fn, recurse)
 
     def sparse_matrix(self) -> scipy.sparse.csr_matrix:
         """The stacked (6 N, C) basis matrix (value, d1, d2, d11, d12, d22 blocks), float64.

@@ -5,6 +5,8 @@ import torch
 
 from typing import Optional
 
+from pydantic import Field
+
 from ..config import Config, Positive
 from ..energies import AreaGlobal
 from .base import Effect, HessianShare, register_effect
@@ -13,8 +15,10 @@ from .base import Effect, HessianShare, register_effect
 class AreaConfig(Config):
     """[effects.area]: mu_area in pN/nm^3 (Table 1: 1e-3); the target A0 (nm^2) defaults to the initial area."""
 
-    mu_area: Positive
-    target: Optional[Positive] = None
+    mu_area: Positive = Field(description="weight of the penalty mu_area (A - A0)^2 on the total area A, pN/nm^3 "
+                                          "(Table 1: 1e-3)")
+    target: Optional[Positive] = Field(None, description="the target area A0, nm^2; unset: the area of the "
+                                                         "initial shape")
 
 
 @register_effect

@@ -1,7 +1,7 @@
 """The local area penalty (paper section 3.2): sqrt(a) kept within [alpha, beta] sqrt(a0)."""
 from __future__ import annotations
 
-from pydantic import model_validator
+from pydantic import Field, model_validator
 
 from ..config import Config, Positive, field_error
 from ..energies import AreaLocal
@@ -11,9 +11,10 @@ from .base import Effect, register_effect
 class AreaLocalConfig(Config):
     """[effects.area_local]: mu_area_local in pN/nm, 0 < alpha < 1 < beta (sqrt(a0) of the initial shape)."""
 
-    mu_area_local: Positive
-    alpha: Positive
-    beta: Positive
+    mu_area_local: Positive = Field(description="weight of the penalty on the area element sqrt(a) outside "
+                                                "[alpha, beta] sqrt(a0), pN/nm (a0 of the initial shape)")
+    alpha: Positive = Field(description="lower bound of sqrt(a)/sqrt(a0), dimensionless, < 1")
+    beta: Positive = Field(description="upper bound of sqrt(a)/sqrt(a0), dimensionless, > 1")
 
     @model_validator(mode="after")
     def _bounds(self):
@@ -26,7 +27,10 @@ class AreaLocalConfig(Config):
 
 @register_effect
 class AreaLocalEffect(Effect):
-    """Acts only on strongly stretched or compressed elements; a per-point density of D."""
+    """Acts only on strongly stretched or compressed elements.
+
+    Its term is a per-point density of D (``local``).
+    """
 
     name = "area_local"
     Config = AreaLocalConfig

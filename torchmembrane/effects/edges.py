@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import torch
 
+from pydantic import Field
+
 from ..config import Config, Positive
 from ..energies import EdgeHold
 from ..optim.preconditioner import isotropic_point_gram
@@ -12,7 +14,8 @@ from .base import Effect, HessianShare, register_effect
 class EdgesConfig(Config):
     """[effects.edges]: mu_edge in pN/nm^2 (1e2 holds the edges to 1e-4 nm against 0.01 pN/nm)."""
 
-    mu_edge: Positive
+    mu_edge: Positive = Field(description="weight of mu_edge int |r - r0|^2 ds0 holding both free edges "
+                                          "(s2 = 0 and s2 = L2) where they start, pN/nm^2")
 
 
 @register_effect

@@ -40,7 +40,7 @@ class NumberTable(Config):
 
 @register_effect
 class LeadingEdgeEffect(Effect):
-    """[effects.leading_edge] (paper section 5.1): the format only, until the lamellipodium issue builds it."""
+    """The lamellipodium's leading edge (paper section 5.1): the format only, until its issue builds it."""
 
     name = "leading_edge"
     Config = NumberTable

@@ -1,6 +1,8 @@
 """The rear tension of eq. (3), a non-conservative force evaluated on the frozen shape M*."""
 from __future__ import annotations
 
+from pydantic import Field
+
 from ..config import Config, Positive
 from ..energies import Pull
 from .base import Effect, register_effect
@@ -9,7 +11,8 @@ from .base import Effect, register_effect
 class PullConfig(Config):
     """[effects.pull]: mu_pull in pN/nm, the line tension at the rear boundary."""
 
-    mu_pull: Positive
+    mu_pull: Positive = Field(description="line tension pulling both rear lines (s2 = 0 and s2 = L2) away from "
+                                          "the membrane, pN/nm (2 mu_pull x_max in all)")
 
 
 @register_effect

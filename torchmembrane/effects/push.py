@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import torch
 
+from pydantic import Field
+
 from ..config import Config, Positive
 from ..energies import Push
 from .base import Effect, HessianShare, register_effect
@@ -12,7 +14,8 @@ from .contacts import contact_gram
 class PushConfig(Config):
     """[effects.push]: mu_push in pN/nm (Table 1: 1e3)."""
 
-    mu_push: Positive
+    mu_push: Positive = Field(description="an obstacle outside the cell (signed distance d < 0) costs mu_push d^2, "
+                                          "pN/nm (Table 1: 1e3)")
 
 
 @register_effect

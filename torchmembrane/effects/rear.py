@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 import torch
-from pydantic import field_validator
+from pydantic import Field, field_validator
 
 from ..config import Config, Positive, Vector3
 from ..energies import RearBoundary
@@ -13,8 +13,11 @@ from .base import Effect, HessianShare, register_effect
 class RearConfig(Config):
     """[effects.rear]: mu_rear in pN/nm^2 (Table 1: 1e2); direction d, non-zero, stored as given."""
 
-    mu_rear: Positive
-    direction: Vector3 = (0.0, 1.0, 0.0)
+    mu_rear: Positive = Field(description="weight of the penalty mu_rear int (r . d - mean)^2 ds holding both "
+                                          "rear lines (s2 = 0 and s2 = L2) in one plane normal to d, pN/nm^2 "
+                                          "(Table 1: 1e2)")
+    direction: Vector3 = Field((0.0, 1.0, 0.0), description="the normal d of that plane, non-zero (normalised "
+                                                              "when used)")
 
     @field_validator("direction")
     @classmethod

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import torch
 
+from pydantic import Field
+
 from ..config import Config, Positive
 from ..energies.regularization import TangentialFriction
 from .base import Effect, register_effect
@@ -11,7 +13,8 @@ from .base import Effect, register_effect
 class TangentialConfig(Config):
     """[effects.tangential]: mu_tan in pN/nm^3; the term is named "friction"."""
 
-    mu_tan: Positive
+    mu_tan: Positive = Field(description="weight of the friction mu_tan/2 int |P (r - r_ref)|^2 d sigma on the "
+                                         "tangential move since the start of the solve, pN/nm^3")
 
 
 @register_effect

@@ -1,6 +1,8 @@
 """A surface tension sigma int d sigma (not in the paper: a membrane tied to a lipid reservoir)."""
 from __future__ import annotations
 
+from pydantic import Field
+
 from ..config import Config, Positive
 from ..energies import Tension
 from .base import Effect, register_effect
@@ -9,7 +11,8 @@ from .base import Effect, register_effect
 class TensionConfig(Config):
     """[effects.tension]: sigma in pN/nm (cell membranes: about 0.003-0.3 pN/nm)."""
 
-    sigma: Positive
+    sigma: Positive = Field(description="surface tension, the energy sigma times the area, pN/nm (cell membranes: "
+                                        "about 0.003-0.3 pN/nm)")
 
 
 @register_effect

@@ -22,6 +22,8 @@ import math
 
 import torch
 
+from pydantic import Field
+
 from ..config import Config, Flag, Positive
 from ..energies import Tether
 from ..process import Event, Process, StepContext
@@ -35,9 +37,11 @@ REFINE_SUBSTEPS = 4  # into this many
 class TetherConfig(Config):
     """[effects.tether]: mu_tether (spring constant k, pN/nm), f_max (pN); predictor (see the module)."""
 
-    mu_tether: Positive
-    f_max: Positive
-    predictor: Flag = True
+    mu_tether: Positive = Field(description="spring constant k of the tether springs, pN/nm")
+    f_max: Positive = Field(description="rupture force F_max: a tether whose tension k d exceeds it breaks, pN "
+                                        "(an obstacle's own f_max overrides it)")
+    predictor: Flag = Field(True, description="before the obstacles move, move the surface at every engaged "
+                                              "tether with its obstacle (the next solve starts as stretched)")
 
 
 def _state(problem, term: Tether):
@@ -136,7 +140,7 @@ class TetherRupture(Process):
 
 @register_effect
 class TetherEffect(Effect):
-    """Capped springs to the tethered obstacles, their rupture and their predictor."""
+    """The springs' energy, their rupture after every solve and the predictor before the obstacles move."""
 
     name = "tether"
     Config = TetherConfig

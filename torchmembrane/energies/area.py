@@ -40,7 +40,7 @@ class AreaGlobal(nn.Module):
         return area_global_penalty(geometry.weights.sum(), self.target_area, self.mu_area)
 
     def extra_repr(self) -> str:
-        return f"mu_area={self.mu_area}, target_area={self.target_area}"
+        return f"mu_area={self.mu_area:g}, target_area={self.target_area:.8g}"
 
 
 def tension_energy(area: torch.Tensor, sigma: float) -> torch.Tensor:

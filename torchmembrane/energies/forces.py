@@ -39,10 +39,16 @@ def frozen_work(points: torch.Tensor, directions: torch.Tensor, weights: torch.T
 
 
 def _same_samples(current, frozen, what: str, term: str) -> None:
+    """Refuse a frozen shape sampled at other points or held in another dtype than the current one."""
     if current.points.shape != frozen.points.shape:
         raise ValueError(
             f"{term}: the current and frozen {what} have {current.points.shape[0]} and {frozen.points.shape[0]} "
             "points; sample both at the same parameter points"
+        )
+    if current.points.dtype != frozen.points.dtype:  # torch would promote the energy silently
+        raise TypeError(
+            f"{term}: the current {what} are {current.points.dtype} but the frozen ones {frozen.points.dtype}; "
+            "evaluate both with the same membrane dtype"
         )
 
 

@@ -22,7 +22,7 @@ import io
 import json
 import os
 import re
-import tempfile
+import secrets
 import warnings
 from pathlib import Path
 
@@ -47,9 +47,30 @@ def _fsync_directory(directory: Path) -> None:
         os.close(fd)
 
 
+def _create_temporary(directory: Path, prefix: str) -> tuple[int, str]:
+    """Open a new file ``directory/prefix<random>.tmp`` exclusively; (descriptor, path).
+
+    Unlike ``tempfile.mkstemp`` (always 0600) the file is created with mode 0666, so
+    the umask gives it the same permissions as any other file the run writes.
+    """
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0) | getattr(os, "O_CLOEXEC", 0)
+    for _ in range(100):
+        temp = os.path.join(directory, f"{prefix}{secrets.token_hex(8)}{_TEMP_SUFFIX}")
+        try:
+            return os.open(temp, flags, 0o666), temp
+        except FileExistsError:
+            continue
+    raise FileExistsError(f"could not create a temporary file {prefix}*{_TEMP_SUFFIX} in {directory}")
+
+
 def write_bytes_atomic(path: Path, data: bytes, temp_prefix: str) -> None:
-    """Write ``data`` to ``path`` via a fsynced temporary file in the same directory and a rename."""
-    fd, temp = tempfile.mkstemp(dir=path.parent, prefix=temp_prefix, suffix=_TEMP_SUFFIX)
+    """Write ``data`` to ``path`` via a fsynced temporary file in the same directory and a rename.
+
+    The file gets the usual permissions (0666 less the umask, e.g. 0644), like files
+    written with ``open()``.
+    """
+    path = Path(path)
+    fd, temp = _create_temporary(path.parent, temp_prefix)
     try:
         with os.fdopen(fd, "wb") as handle:
             handle.write(data)

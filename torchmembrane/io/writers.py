@@ -12,6 +12,7 @@ import json
 from pathlib import Path
 
 from .checkpoint import save_checkpoint
+from .export import write_ply
 from .trajectory import write_step
 
 
@@ -53,7 +54,8 @@ class MeshWriter:
     def on_step(self, record, state) -> None:
         if record.step % self.every == 0 or record.events:
             mesh = self.membrane.to_trimesh()
-            mesh.export(self.folder / f"step_{record.step:06d}.ply")
+            # the run's precision and every vertex attribute (trimesh's own PLY export writes float32)
+            write_ply(mesh, self.folder / f"step_{record.step:06d}.ply", dtype=self.membrane.control_points.dtype)
             if self.monitor is not None:
                 self.monitor.mesh("membrane", mesh, record.step)
 

@@ -8,9 +8,11 @@ shape without Pull or Volume).
 from __future__ import annotations
 
 import dataclasses
+import warnings
 
 import torch
 
+from ..config import SceneError
 from ..effects import BuildContext, Effect, build_effects
 from ..membrane import Membrane
 from ..obstacles import Obstacles
@@ -68,6 +70,33 @@ def _check_initial_shape(geometry) -> None:
         )
 
 
+def _check_inputs(scene: Scene, effects: list[Effect]) -> None:
+    """Scene errors that only the built terms reveal: no term at all, or a term that reads absent obstacles."""
+    if not any(effect.terms for effect in effects):
+        raise SceneError("effects", "switches on no energy term; name at least one effect, e.g. [effects.bending]")
+    if not scene.obstacles:
+        for effect in effects:
+            if any("distances" in getattr(t, "requires", ()) for t in effect.terms.values()):
+                raise SceneError(f"effects.{effect.name}", "reads the obstacles' distances, but the scene has no "
+                                                           "[[obstacles]]; add one or remove the effect")
+
+
+def _warn_about_obstacles(scene: Scene, geometry, boundary, problem) -> None:
+    """Warnings (not errors) for obstacles that cannot act as the scene probably means."""
+    if not scene.obstacles:
+        return
+    if "distances" not in problem.requires:
+        warnings.warn(f"scene {scene.name!r}: {len(scene.obstacles)} obstacle(s) but no effect reads them "
+                      f"(such as push or tether), so they do nothing", UserWarning, stacklevel=3)
+    y = torch.cat([geometry.points[:, 1], boundary.points[:, 1]])  # the quadrature points and the edges
+    low, high = round(float(y.min()), 3) + 0.0, round(float(y.max()), 3) + 0.0  # + 0.0: no "-0"
+    for i, o in enumerate(scene.obstacles):
+        if not low <= o.position[1] <= high:
+            warnings.warn(f"obstacles[{i}]: y = {o.position[1]:g} nm lies outside the sheet's extent in y "
+                          f"[{low:g}, {high:g}] nm (x wraps with the period, y does not)", UserWarning,
+                          stacklevel=3)
+
+
 def _obstacles(scene: Scene, dtype, device) -> Obstacles | None:
     if not scene.obstacles:
         return None
@@ -92,9 +121,9 @@ def build(scene: Scene, device: torch.device | str | None = None, points_per_cel
     obstacles = _obstacles(scene, dtype, device)
     context = BuildContext(membrane, geometry, boundary, obstacles, points_per_cell, scene)
     effects = build_effects(scene.effects, context, dtype=dtype, device=device)
-    if not effects:
-        raise ValueError(f"scene {scene.name!r} switches on no energy term")
+    _check_inputs(scene, effects)
     problem = QuasistaticProblem(membrane, effects, obstacles, points_per_cell)
+    _warn_about_obstacles(scene, geometry, boundary, problem)
     s = scene.solver
     processes: list[Process] = []
     if s.reparametrize:

@@ -19,15 +19,18 @@ uninterrupted one exactly.
 """
 from __future__ import annotations
 
+import hashlib
 import json
+import shutil
 import signal
+import sys
 import time
 from pathlib import Path
 
 import torch
 from tqdm import tqdm
 
-from ..io.checkpoint import write_bytes_atomic, load_latest_checkpoint, write_json_atomic
+from ..io.checkpoint import load_latest_checkpoint, write_bytes_atomic, write_json_atomic
 from ..io.records import read_records
 from ..io.trajectory import read_trajectory, write_membrane_spec
 from ..io.writers import CheckpointWriter, MeshWriter, RecordsWriter, TensorBoardWriter, TrajectoryWriter
@@ -41,18 +44,70 @@ class _Stop(Exception):
     pass
 
 
+class RunFolderError(ValueError):
+    """A run folder cannot be used as asked: it holds another run, or has no checkpoint to resume."""
+
+
+def scene_hash(scene: Scene) -> str:
+    """sha256 of the validated scene's canonical JSON (Scene.to_dict, sorted keys)."""
+    return hashlib.sha256(json.dumps(scene.to_dict(), sort_keys=True).encode()).hexdigest()
+
+
+def _flat(value, prefix: str = "") -> dict:
+    if isinstance(value, dict):
+        out = {}
+        for key, item in value.items():
+            out.update(_flat(item, f"{prefix}.{key}" if prefix else str(key)))
+        return out
+    if isinstance(value, list) and value and all(isinstance(v, dict) for v in value):
+        out = {}
+        for i, item in enumerate(value):
+            out.update(_flat(item, f"{prefix}[{i}]"))
+        return out
+    return {prefix: value}
+
+
+def scene_differences(old: dict, new: dict) -> list[str]:
+    """``"path: old -> new"`` for every field where two scene dicts differ (``(absent)`` where missing)."""
+    a, b = _flat(old), _flat(new)
+    return [f"{key}: {a.get(key, '(absent)')!r} -> {b.get(key, '(absent)')!r}"
+            for key in sorted(set(a) | set(b)) if a.get(key, "(absent)") != b.get(key, "(absent)")]
+
+
+def _prepare(out: Path, resume: bool, overwrite: bool) -> None:
+    """Refuse a folder that holds another run (unless ``overwrite`` clears it) or files that are not a run's."""
+    if resume or not out.exists():
+        return
+    if not out.is_dir():
+        raise RunFolderError(f"{out} is a file, not a run folder")
+    if not any(out.iterdir()):
+        return
+    if not (out / "scene.json").exists():
+        raise RunFolderError(f"{out} holds files that are not a torchmembrane run; choose another --out")
+    if not overwrite:
+        raise RunFolderError(f"{out} already holds a run; continue it with --resume, replace it with --overwrite, "
+                             "or choose another --out")
+    shutil.rmtree(out)
+
+
 def _membrane_spec(scene: Scene) -> dict:
     m = scene.membrane
     return {"n1": m.n1, "n2": m.n2, "x_max": m.x_max, "L2": m.L2, "q": m.q, "rule": m.rule, "order": m.order,
             "dtype": scene.dtype}
 
 
-def _resume(sim: Simulation, out: Path) -> bool:
-    """Restore the newest valid checkpoint and drop the records after it; False if there is none."""
+def _resume(sim: Simulation, out: Path, scene: Scene) -> None:
+    """Restore the newest valid checkpoint of the same scene and drop the records after it."""
     found = load_latest_checkpoint(out / "checkpoints")
     if found is None:
-        return False
-    state = SimulationState.from_dict(found[1]["state"])
+        raise RunFolderError(f"--resume: {out / 'checkpoints'} holds no valid checkpoint to resume from; "
+                             "run without --resume to start afresh")
+    payload = found[1]
+    if payload.get("scene_hash") != scene_hash(scene):
+        differences = scene_differences(payload.get("scene", {}), scene.to_dict())
+        raise RunFolderError(f"--resume: the checkpoint in {out} belongs to another scene; it differs in "
+                             + "; ".join(differences[:8]) + (" ..." if len(differences) > 8 else ""))
+    state = SimulationState.from_dict(payload["state"])
     sim.restore(state)
     path = out / "records.jsonl"
     kept = [r for r in read_records(out) if r["step"] <= state.step] if path.exists() else []
@@ -69,7 +124,8 @@ def _writers(scene: Scene, run, out: Path, resumed_at: int | None):
         monitor = Monitor(out / "tensorboard", purge_step=None if resumed_at is None else resumed_at + 1)
         writers.append(TensorBoardWriter(monitor, run.effects))
     writers.append(MeshWriter(out, run.membrane, scene.output.mesh_every, monitor))
-    checkpoints = CheckpointWriter(out, scene.output.checkpoint_every)
+    checkpoints = CheckpointWriter(out, scene.output.checkpoint_every,
+                                   extra={"scene": scene.to_dict(), "scene_hash": scene_hash(scene)})
     return writers + [checkpoints], checkpoints
 
 
@@ -94,12 +150,18 @@ def summarize(scene: Scene, out: Path, wall_this_session: float) -> dict:
     }
 
 
-def run_scene(scene: Scene, out: Path | str, *, resume: bool = False, device=None, progress: bool = True,
-              max_steps: int | None = None) -> dict:
+def run_scene(scene: Scene, out: Path | str, *, resume: bool = False, overwrite: bool = False, device=None,
+              progress: bool = True, max_steps: int | None = None) -> dict:
     """Run ``scene`` into the folder ``out`` and return the summary dict.
+
+    A folder is one run: one that already holds a run is refused (RunFolderError) unless
+    ``resume`` continues it (its checkpoint must belong to the same scene) or ``overwrite``
+    clears it; a folder with other files is never cleared.  A run stopped by SIGINT or
+    SIGTERM (or ``max_steps``) checkpoints and returns ``{"stopped": True, "signal": ...}``.
 
     Args:
         resume: continue from the newest valid checkpoint in ``out/checkpoints``.
+        overwrite: clear a folder that holds another run first.
         device: torch device for the run (default CPU).
         progress: show a tqdm progress bar.
         max_steps: stop after this many new steps (for tests); the folder is then resumable.
@@ -107,13 +169,15 @@ def run_scene(scene: Scene, out: Path | str, *, resume: bool = False, device=Non
     out = Path(out)
     if scene.time is None:
         raise ValueError(f"scene {scene.name!r} has no [time] section, so there is nothing to run")
+    _prepare(out, resume, overwrite)
     run = build(scene, device=device)
     sim = Simulation(run)
+    if resume:
+        _resume(sim, out, scene)
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out / "scene.json", scene.to_dict())
     write_membrane_spec(out, _membrane_spec(scene))
-    resumed = resume and _resume(sim, out)
-    writers, checkpoints = _writers(scene, run, out, sim.step_index if resumed else None)
+    writers, checkpoints = _writers(scene, run, out, sim.step_index if resume else None)
     stop = {"signal": None}
 
     def handler(signum, frame):
@@ -131,7 +195,7 @@ def run_scene(scene: Scene, out: Path | str, *, resume: bool = False, device=Non
             for writer in writers:
                 writer.on_step(rec, last)
             if not rec.converged:
-                tqdm.write(f"step {rec.step} (t = {rec.time:.3f} s) did not converge: {rec.reason}")
+                tqdm.write(f"step {rec.step} (t = {rec.time:.3f} s) did not converge: {rec.reason}", file=sys.stderr)
             bar.n = min(int(round(rec.time / scene.time.dt)), total_steps)
             bar.set_postfix(E=f"{rec.energy:.4g}", it=rec.iterations)
             new_steps += 1
@@ -139,7 +203,8 @@ def run_scene(scene: Scene, out: Path | str, *, resume: bool = False, device=Non
                 checkpoints.save(last)
                 raise _Stop()
     except _Stop:
-        return {"stopped": True, "step": sim.step_index, "time": sim.time}
+        name = signal.Signals(stop["signal"]).name if stop["signal"] is not None else None
+        return {"stopped": True, "signal": name, "step": sim.step_index, "time": sim.time}
     except FloatingPointError as err:
         # keep the last good state: the last recorded step, checkpointed so that the run can resume
         if last.relaxed:

@@ -12,8 +12,10 @@ dict (:meth:`Scene.from_dict`) and validated there, before anything is written; 
 line.  :meth:`Scene.to_dict` gives back a JSON-compatible dict with every default
 filled in, and ``Scene.from_dict(scene.to_dict()) == scene``.
 
-The format, with units (nm, pN, s; energies pN nm).  Sections are optional unless
-marked required; keys without a default are required within their section::
+The format in brief; docs/scenes.md, generated from these models by
+scripts/scene_docs.py, lists every key with its type, default, meaning and unit.
+Units nm, pN, s; energies pN nm.  Sections are optional unless marked required; keys
+without a default are required within their section::
 
     name = "..."                   # required
     seed = 0                       # torch.Generator seed
@@ -157,17 +159,24 @@ class Scene(Config):
 
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False, arbitrary_types_allowed=True)
 
-    name: Annotated[str, Field(strict=True)]
-    membrane: MembraneConfig
-    seed: Annotated[Integer, Field(ge=0, lt=2**63)] = 0
-    dtype: choice(*DTYPES) = "float64"
-    plugins: tuple[Annotated[str, Field(strict=True)], ...] = ()
-    effects: Effects = Effects()
-    obstacles: tuple[ObstacleConfig, ...] = ()
-    time: Optional[TimeConfig] = None
-    solver: SolverConfig = SolverConfig()
-    output: OutputConfig = OutputConfig()
-    filaments: Optional[FilamentsConfig] = None
+    name: Annotated[str, Field(strict=True)] = Field(description="a label for the run, non-empty")
+    membrane: MembraneConfig = Field(description="grid, quadrature and initial shape: a table [membrane]")
+    seed: Annotated[Integer, Field(ge=0, lt=2**63)] = Field(0, description="seed of the run's torch.Generator, "
+                                                                           "which makes every random draw")
+    dtype: choice(*DTYPES) = Field("float64", description="floating-point precision of the run")
+    plugins: tuple[Annotated[str, Field(strict=True)], ...] = Field((), description=(
+        "Python modules (dotted names) or .py files (relative to the scene file) imported before the effects "
+        "are read; they may register effects"))
+    effects: Effects = Field(Effects(), description="the effects that are on, one table [effects.<name>] each; "
+                                                    "an effect the scene does not name is off")
+    obstacles: tuple[ObstacleConfig, ...] = Field((), description="the obstacles, one table [[obstacles]] each, "
+                                                                  "in file order")
+    time: Optional[TimeConfig] = Field(None, description="time stepping: a table [time]; unset: no time loop "
+                                                         "(torchmembrane run refuses the scene)")
+    solver: SolverConfig = Field(SolverConfig(), description="solver settings: a table [solver]")
+    output: OutputConfig = Field(OutputConfig(), description="what a run writes: a table [output]")
+    filaments: Optional[FilamentsConfig] = Field(None, description="filament processes: tables [filaments.*] "
+                                                                   "(format only)")
 
     @field_validator("name")
     @classmethod
@@ -215,7 +224,13 @@ class Scene(Config):
     def from_toml(cls, path: str | Path) -> "Scene":
         """A validated Scene from a TOML file (UTF-8)."""
         path = Path(path)
-        return cls.from_toml_text(path.read_text(encoding="utf-8"), file=str(path), base=path.resolve().parent)
+        try:
+            text = path.read_text(encoding="utf-8")
+        except UnicodeDecodeError as err:
+            raise SceneError("", f"is not a UTF-8 text file ({err.reason} at byte {err.start})", file=str(path)) from None
+        except OSError as err:
+            raise SceneError("", f"cannot read the scene file: {err.strerror or err}", file=str(path)) from None
+        return cls.from_toml_text(text, file=str(path), base=path.resolve().parent)
 
     def to_dict(self) -> dict:
         """A JSON-compatible dict with every default filled in; absent sections stay absent."""
@@ -287,6 +302,17 @@ def import_plugins(plugins: Any, base: Path | None = None) -> None:
         except Exception as err:  # noqa: BLE001 - any failure to import is the scene's error
             sys.modules.pop(f"torchmembrane_plugin_{Path(plugin).stem}", None)
             raise SceneError(f"plugins[{i}]", f"could not import {plugin!r}: {type(err).__name__}: {err}") from None
+
+
+def in_file(err: SceneError, path: str | Path) -> SceneError:
+    """A SceneError raised after loading (at build) located in the scene file and its line."""
+    if err.file is not None:
+        return err
+    try:
+        lines = key_lines(Path(path).read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError):
+        return err.located(str(path), None)
+    return err.located(str(path), line_of(err.path, lines))
 
 
 def load_scene(path: str | Path) -> Scene:

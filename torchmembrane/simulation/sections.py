@@ -30,11 +30,13 @@ class InitialShape(Config):
     y = ``tip_y`` and its z range is centred at z = 0.  Keys of the other shape are refused.
     """
 
-    shape: choice(*SHAPES)
-    L2: Optional[Positive] = None
-    flat: Optional[NonNegative] = None
-    turn: Optional[Positive] = None
-    tip_y: Optional[Number] = None
+    shape: choice(*SHAPES) = Field(description='the initial surface: "flat", the sheet r = (s1, s2, 0), or '
+                                               '"hairpin", two flat parts joined by a U-turn towards -z')
+    L2: Optional[Positive] = Field(None, description="length of the sheet in y, nm: it spans 0 <= y <= L2")
+    flat: Optional[NonNegative] = Field(None, description="length of each flat part, nm")
+    turn: Optional[Positive] = Field(None, description="arc length of the U-turn, nm (L2 = 2 flat + turn)")
+    tip_y: Optional[Number] = Field(None, description="y of the foremost point (the middle of the turn), nm; the "
+                                                      "z range is centred at z = 0")
 
     KEYS: ClassVar[dict] = {"flat": ("shape", "L2"), "hairpin": ("shape", "flat", "turn", "tip_y")}
     REQUIRED: ClassVar[dict] = {"flat": ("L2",), "hairpin": ("flat", "turn")}
@@ -87,13 +89,19 @@ class MembraneConfig(Config):
     """[membrane]: n1 (periodic, >= 3) and n2 (>= 2) grid points, the period x_max (nm), the
     quadrature (q >= 1 sub-triangles per edge, rule, order of "gauss") and the initial shape."""
 
-    n1: Annotated[Integer, Field(ge=MIN_N1)]
-    n2: Annotated[Integer, Field(ge=MIN_N2)]
-    x_max: Positive
-    initial: InitialShape
-    q: Count = 4
-    rule: choice(*RULES) = "paper"
-    order: Count = 4
+    n1: Annotated[Integer, Field(ge=MIN_N1)] = Field(description="grid points in s1, along x; periodic: "
+                                                                  "n1 - 1 grid spacings make one period x_max")
+    n2: Annotated[Integer, Field(ge=MIN_N2)] = Field(description="grid points in s2, from one free edge "
+                                                                  "(s2 = 0) to the other (s2 = L2)")
+    x_max: Positive = Field(description="the period in x, nm: the membrane repeats with it and obstacle "
+                                        "positions wrap in x with it")
+    initial: InitialShape = Field(description="the initial shape: a table [membrane.initial]")
+    q: Count = Field(4, description="quadrature: every triangle of the grid is cut into q^2 sub-triangles")
+    rule: choice(*RULES) = Field("paper", description='quadrature rule on each sub-triangle: "paper" (its '
+                                                      'centroid), "radon7" (7 points, exact to degree 5) or '
+                                                      '"gauss" (order x order points)')
+    order: Count = Field(4, description='points per direction of the "gauss" rule (exact to degree '
+                                        '2 order - 1); unused by the other rules')
 
     def to_dict(self) -> dict:
         out = super().to_dict()
@@ -114,9 +122,12 @@ class Motion(Config):
     rests.  Positions are the exact integral of that piecewise-constant velocity.
     """
 
-    kind: choice(*MOTIONS) = "fixed"
-    times: tuple[Number, ...] = ()
-    velocities: tuple[Vector3, ...] = ()
+    kind: choice(*MOTIONS) = Field("fixed", description='"fixed" (the obstacle stays where it is) or '
+                                                        '"piecewise_velocity"')
+    times: tuple[Number, ...] = Field((), description="s: velocity k applies from times[k] until times[k + 1], "
+                                                      "the last for ever; strictly ascending, times[0] >= 0, "
+                                                      "and the obstacle rests before times[0]")
+    velocities: tuple[Vector3, ...] = Field((), description="nm/s: one velocity [vx, vy, vz] per time")
 
     KEYS: ClassVar[dict] = {"fixed": ("kind",), "piecewise_velocity": ("kind", "times", "velocities")}
 
@@ -187,10 +198,11 @@ class ObstacleConfig(Config):
     """One [[obstacles]] entry: a point (nm) at t = 0 (x wraps with the period), tethered or not,
     its motion, and optionally its own tether rupture force ``f_max`` (pN, overrides effects.tether.f_max)."""
 
-    position: Vector3
-    tethered: Flag = True
-    motion: Motion = Motion()
-    f_max: Optional[Positive] = None
+    position: Vector3 = Field(description="[x, y, z] at t = 0, nm; x wraps with the period x_max")
+    tethered: Flag = Field(True, description="held by a breakable tether (when [effects.tether] is on)")
+    motion: Motion = Field(Motion(), description="how it moves: an inline table motion = { kind = ... }")
+    f_max: Optional[Positive] = Field(None, description="its own tether rupture force, pN; unset: "
+                                                        "effects.tether.f_max")
 
     def to_dict(self) -> dict:
         out = {"position": list(self.position), "tethered": self.tethered, "motion": self.motion.to_dict()}
@@ -206,9 +218,10 @@ class ObstacleConfig(Config):
 class TimeConfig(Config):
     """[time]: steps of dt (s, <= t_end) up to t_end (s); refine_events allows finer steps at events."""
 
-    t_end: Positive
-    dt: Positive = 0.1
-    refine_events: Flag = True
+    t_end: Positive = Field(description="end time, s; the run steps from t = 0 to t_end")
+    dt: Positive = Field(0.1, description="time step, s (<= t_end)")
+    refine_events: Flag = Field(True, description="cut a step into sub-steps near an event (a tether close to "
+                                                  "rupture, or pulled fast)")
 
     @model_validator(mode="after")
     def _fits(self):
@@ -233,34 +246,50 @@ class SolverConfig(Config):
             element's shape) or "area" (even area), iterations and fidelity.
     """
 
-    max_iter: Count = 200
-    grad_tol: Positive = 1e-6
-    history: Count = 10
-    max_outer: Count = 10
-    fixed_point_tol: Positive = 1e-3
-    coordinates: choice("control_points", "normal") = "control_points"
-    reparametrize: Flag = False
-    reparametrize_target: choice(*REPARAMETRIZE_TARGETS) = "metric"
-    reparametrize_iter: Count = 10
-    reparametrize_fidelity: Positive = 1e4
+    max_iter: Count = Field(200, description="L-BFGS iterations per outer iteration")
+    grad_tol: Positive = Field(1e-6, description="dimensionless: converged when the largest gradient component "
+                                                 "|dE/dX| is below grad_tol times the scene's force scale (the "
+                                                 "largest force an effect exerts, pN)")
+    history: Count = Field(10, description="L-BFGS memory: the number of past steps kept")
+    max_outer: Count = Field(10, description="fixed-point (outer) iterations: each freezes the shape M* and "
+                                             "re-projects the contact points, then minimizes")
+    fixed_point_tol: Positive = Field(1e-3, description="converged when no contact point moved more than "
+                                                        "this, nm")
+    coordinates: choice("control_points", "normal") = Field("control_points", description=(
+        'the unknowns: "control_points" (free xyz of the control points, the paper\'s) or "normal" '
+        "(normal displacements of the control points)"))
+    reparametrize: Flag = Field(False, description="before every time step, move the parametrization towards "
+                                                   "the initial one, keeping the shape")
+    reparametrize_target: choice(*REPARAMETRIZE_TARGETS) = Field("metric", description=(
+        'what the re-parametrization keeps regular: "metric" (each element\'s shape) or "area" (even area)'))
+    reparametrize_iter: Count = Field(10, description="L-BFGS iterations of each re-parametrization")
+    reparametrize_fidelity: Positive = Field(1e4, description="weight of keeping the shape against the "
+                                                              "regularity, dimensionless")
 
 
 class OutputConfig(Config):
     """[output]: checkpoint and mesh every so many steps, TensorBoard, figures."""
 
-    checkpoint_every: Count = 5
-    mesh_every: Count = 5
-    tensorboard: Flag = True
-    figures: Flag = True
+    checkpoint_every: Count = Field(5, description="a checkpoint every so many steps, in checkpoints/ (and "
+                                                   "on SIGINT or SIGTERM)")
+    mesh_every: Count = Field(5, description="a mesh meshes/step_XXXXXX.ply every so many steps (and at every "
+                                             "step with events)")
+    tensorboard: Flag = Field(True, description="write TensorBoard event files in tensorboard/")
+    figures: Flag = Field(True, description="draw figures/*.png (energies, solver, forces, snapshots) at the end "
+                                            "of torchmembrane run; torchmembrane render draws them later")
 
 
 class FilamentsConfig(Config):
     """[filaments]: the filament processes, each a table of positive numbers (format only)."""
 
-    polymerization: Optional[NumberTable] = None
-    branching: Optional[NumberTable] = None
-    capping: Optional[NumberTable] = None
-    untethering: Optional[NumberTable] = None
+    polymerization: Optional[NumberTable] = Field(None, description="filament polymerization: named numbers "
+                                                                    "> 0 (keys and units not fixed yet)")
+    branching: Optional[NumberTable] = Field(None, description="filament branching: named numbers > 0 (keys and "
+                                                               "units not fixed yet)")
+    capping: Optional[NumberTable] = Field(None, description="filament capping: named numbers > 0 (keys and "
+                                                             "units not fixed yet)")
+    untethering: Optional[NumberTable] = Field(None, description="filament untethering: named numbers > 0 (keys "
+                                                                 "and units not fixed yet)")
 
     def to_dict(self) -> dict:
         return {name: getattr(self, name).to_dict() for name in self.active}

@@ -5,8 +5,9 @@
 The same run as ``torchmembrane run`` but spelled out: build the scene, loop over the
 quasistatic steps, log each step with a SummaryWriter, checkpoint every few steps,
 export a mesh at the end.  Prints the force balance in z the minimal scene is built
-for: the obstacle carries the pressure on the sheet, less the share that the tangential
-friction (the solver's per-step in-plane drag) takes while the sheet moves.
+for: the obstacle carries the pressure on the sheet, less what the held edges take (the
+frame's reaction) and the share that the tangential friction (the solver's per-step
+in-plane drag) takes while the sheet moves.
 """
 from __future__ import annotations
 
@@ -56,7 +57,8 @@ def main(argv=None):
         forces[name] = 0.0 if grad is None else -float(grad[..., 2].sum())
     print("z forces on the sheet (pN): " + ", ".join(f"{k} {v:+.4f}" for k, v in forces.items()))
     print(f"obstacle force {record.obstacle_forces[0]:.4f} pN; pressure {-forces.get('volume', 0.0):.4f} pN; "
-          f"friction {forces.get('friction', 0.0):+.4f} pN; sum of all z forces {sum(forces.values()):+.2e} pN")
+          f"edges {forces.get('edges', 0.0):+.4f} pN; friction {forces.get('friction', 0.0):+.4f} pN; "
+          f"sum of all z forces {sum(forces.values()):+.2e} pN")
 
 if __name__ == "__main__":
     main()

@@ -55,11 +55,11 @@ def test_describe_prints_active_terms_and_sizes():
     assert "the relaxation (step 0) and 10 steps, 11 records" in text  # t_end = 1 s in steps of 0.1 s
     assert "target_area=160000)" in text  # not 160000.00000000058
     table = {line.split()[0]: line.split() for line in text.splitlines()[4:] if line.strip()}
-    for name in ("bending", "area", "push", "volume", "rear", "friction"):
+    for name in ("bending", "area", "push", "volume", "edges", "friction", "mesh"):
         assert name in table, name
         float(table[name][1]), float(table[name][2])  # value and the time of one evaluation
     # terms the scene does not name are not listed
-    for name in ("tether", "pull", "area_local"):
+    for name in ("tether", "pull", "area_local", "rear"):
         assert name not in table, name
 
 

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from torchmembrane import energies
-from torchmembrane.energies.regularization import TangentialFriction
+from torchmembrane.energies.regularization import MeshRegularity, TangentialFriction
 from torchmembrane.simulation.build import build
 from torchmembrane.simulation.scene import Scene
 
@@ -23,8 +23,9 @@ EFFECTS = {
     "area": (energies.AreaGlobal, "area", set()),
     "push": (energies.Push, "push", {"distances"}),
     "volume": (energies.Volume, "volume", {"frozen_geometry"}),
-    "rear": (energies.RearBoundary, "rear", {"boundary"}),
+    "edges": (energies.EdgeHold, "edges", {"boundary"}),
     "tangential": (TangentialFriction, "friction", set()),
+    "mesh": (MeshRegularity, "mesh", set()),
 }
 
 
@@ -82,7 +83,7 @@ def assert_sum_of_parts(problem, total, parts):
 def test_full_minimal_scene_builds_every_term_and_sums_them(calls):
     run = build(Scene.from_dict(minimal_dict()))
     problem = run.problem
-    assert list(problem.energy.terms) == ["bending", "area", "push", "volume", "rear", "friction"]
+    assert list(problem.energy.terms) == ["bending", "area", "push", "volume", "edges", "friction", "mesh"]
     assert problem.requires == {"distances", "frozen_geometry", "boundary"}
     total, parts = exercise(problem)
     assert problem.counts["search"] >= 2 and problem.counts["boundary"] >= 3
@@ -113,7 +114,7 @@ def test_effect_switched_off_is_not_built_or_evaluated(calls, effect):
         assert problem.contact is None
     else:
         assert problem.counts["search"] >= 2
-    if effect == "rear":
+    if effect == "edges":
         assert "boundary" not in problem.counts
     else:
         assert problem.counts["boundary"] >= 3
@@ -170,17 +171,17 @@ def test_tension_switched_on_is_built_after_the_area_term():
     data = minimal_dict()
     data["effects"]["tension"] = {"sigma": 0.02}
     problem = build(Scene.from_dict(data)).problem
-    assert list(problem.energy.terms) == ["bending", "area", "tension", "push", "volume", "rear", "friction"]
+    assert list(problem.energy.terms) == ["bending", "area", "tension", "push", "volume", "edges", "friction", "mesh"]
     total, parts = exercise(problem)
     assert parts["tension"].item() == pytest.approx(0.02 * float(problem.membrane().area.detach()), rel=1e-12)
     assert_sum_of_parts(problem, total, parts)
 
 
-def test_edges_switched_on_hold_the_initial_boundary():
+def test_rear_switched_on_is_built_before_the_edges_and_the_edges_hold_the_initial_boundary():
     data = minimal_dict()
-    data["effects"]["edges"] = {"mu_edge": 100.0}
+    data["effects"]["rear"] = {"mu_rear": 100.0, "direction": [0.0, 0.0, 1.0]}
     problem = build(Scene.from_dict(data)).problem
-    assert list(problem.energy.terms) == ["bending", "area", "push", "volume", "rear", "edges", "friction"]
+    assert list(problem.energy.terms) == ["bending", "area", "push", "volume", "rear", "edges", "friction", "mesh"]
     with torch.no_grad():
         start = problem.membrane.boundary().points
     torch.testing.assert_close(problem.energy.terms["edges"].ref_points, start, rtol=0.0, atol=0.0)

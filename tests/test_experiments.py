@@ -19,14 +19,14 @@ def test_minimal_push_script(tmp_path):
     out = subprocess.run([sys.executable, str(ROOT / "experiments" / "minimal_push.py"), "--out", str(tmp_path / "run"),
                           "--scene", str(scene)], capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-2000:]
-    match = re.search(r"obstacle force ([\d.]+) pN; pressure ([\d.]+) pN; friction ([-+\d.]+) pN; "
-                      r"sum of all z forces ([-+\d.e]+) pN", out.stdout)
-    force, pressure, friction, total = map(float, match.groups())
+    match = re.search(r"obstacle force ([\d.]+) pN; pressure ([\d.]+) pN; edges ([-+\d.]+) pN; "
+                      r"friction ([-+\d.]+) pN; sum of all z forces ([-+\d.e]+) pN", out.stdout)
+    force, pressure, edges, friction, total = map(float, match.groups())
     # equilibrium: the z forces of all terms cancel to the solver's tolerance (1e-4 of 1.6 pN per coordinate)
     assert abs(total) < 1e-2 * pressure
-    # the obstacle carries the pressure less the friction's share, which stays below 10 %
-    assert abs(force - (pressure - friction)) < 1e-2 * pressure  # friction pulls down (< 0) while the sheet rises
-    assert abs(friction) < 0.1 * pressure
+    # the obstacle carries the pressure less what the held edges and the friction take
+    assert abs(force - (pressure - edges - friction)) < 1e-2 * pressure
+    assert abs(friction) < 0.1 * pressure and abs(edges) > 0.1 * pressure  # the frame carries a share
     mesh = trimesh.load(tmp_path / "run" / "final.ply", process=False)
     assert len(mesh.faces) > 0
     assert list((tmp_path / "run" / "tensorboard").glob("events.out.tfevents.*"))

@@ -24,8 +24,8 @@ def test_nan_energy_stops_the_run_and_keeps_the_last_good_state(tmp_path, monkey
     def poisoned(self, inputs):
         calls["n"] += 1
         value = original(self, inputs)
-        # from the 400th evaluation on (inside the second or third step) the term turns NaN
-        return value * math.nan if calls["n"] >= 400 else value
+        # from the 45th evaluation on (inside the third step: steps 0, 1 end near 25 and 39) the term turns NaN
+        return value * math.nan if calls["n"] >= 45 else value
 
     monkeypatch.setattr(bending_module.Bending, "forward", poisoned)
     out = tmp_path / "run"

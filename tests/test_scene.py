@@ -117,7 +117,7 @@ def test_base_loads_with_defaults(tmp_path):
 
 def test_shipped_scenes_load():
     minimal = load_scene(SCENES / "minimal.toml")
-    assert minimal.effects.active == ("bending", "area", "push", "volume", "rear", "tangential")
+    assert minimal.effects.active == ("bending", "area", "push", "volume", "edges", "tangential", "mesh")
     assert (minimal.membrane.n1, minimal.membrane.n2, minimal.membrane.q) == (17, 17, 4)
     assert minimal.membrane.L2 == 400.0 and minimal.time.t_end == 1.0
     (obstacle,) = minimal.obstacles

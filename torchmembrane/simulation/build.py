@@ -90,8 +90,9 @@ def _warn_about_obstacles(scene: Scene, geometry, boundary, problem) -> None:
                       f"(such as push or tether), so they do nothing", UserWarning, stacklevel=3)
     y = torch.cat([geometry.points[:, 1], boundary.points[:, 1]])  # the quadrature points and the edges
     low, high = round(float(y.min()), 3) + 0.0, round(float(y.max()), 3) + 0.0  # + 0.0: no "-0"
-    for i, o in enumerate(scene.obstacles):
-        if not low <= o.position[1] <= high:
+    margin = max(scene.membrane.x_max / (scene.membrane.n1 - 1), scene.membrane.L2 / (scene.membrane.n2 - 1))
+    for i, o in enumerate(scene.obstacles):  # a cell's margin: the samples miss a hairpin's very tip
+        if not low - margin <= o.position[1] <= high + margin:
             warnings.warn(f"obstacles[{i}]: y = {o.position[1]:g} nm lies outside the sheet's extent in y "
                           f"[{low:g}, {high:g}] nm (x wraps with the period, y does not)", UserWarning,
                           stacklevel=3)

@@ -1,6 +1,7 @@
 """Kill-and-resume: a run killed with SIGKILL and resumed repeats an uninterrupted run bitwise (CPU, float64)."""
 from __future__ import annotations
 
+import json
 import os
 import random
 import re
@@ -111,6 +112,8 @@ def kill_and_resume(scene: Path, a: Path, b: Path, seed: int = 20261216) -> None
 
     # every field of every step record, the area ratios against the initial shape included
     assert strip(read_records(a)) == strip(read_records(b))
+    lines = [json.loads(line)["step"] for line in (b / "records.jsonl").read_text().splitlines()]
+    assert lines == sorted(set(lines)), "records.jsonl keeps no duplicated steps after the resume"
 
 
 @pytest.mark.slow

@@ -9,18 +9,17 @@ from the grid and rule and rebuilt by the constructor.
 from __future__ import annotations
 
 import dataclasses
-import math
 from typing import Callable
 
 import numpy as np
 import scipy.sparse
-import scipy.sparse.linalg
 import torch
 from torch import nn
 
 from . import _checks
 from . import distance as _distance
 from .geometry.basis import BACKENDS, Basis, ControlGrid, PointBasis, element_basis, sparse_basis
+from .geometry.fit import fit_control_points
 from .geometry.quadrature import RULES, Quadrature, make_rule
 from .geometry.surface import Geometry, geometry_from_derivatives
 
@@ -322,21 +321,7 @@ class Membrane(nn.Module):
             periodic_tol: relative tolerance of the periodicity check.
             **kwargs: forwarded to :class:`Membrane` (q, rule, order, dtype, device, backend).
         """
-        if not callable(fn):
-            raise TypeError(f"fn must be callable fn(s1, s2) -> (..., 3), got {type(fn).__name__}")
-        grid = ControlGrid(n1, n2, x_max, L2)
-        _check_periodic(fn, grid, periodic_tol)
-        basis = element_basis(grid, make_rule("gauss", q=1, order=fit_order))
-        s = torch.as_tensor(basis.params)
-        target = _call_surface(fn, s[:, 0], s[:, 1], "fn").numpy()
-        mat = sparse_basis(basis, grid.num_control, quantities=1)  # (N, C) values
-        weighted = mat.T.multiply(basis.param_weights[None, :]).tocsr()
-        normal = (weighted @ mat).tocsc()
-        affine = np.zeros_like(target)
-        affine[:, 0] = basis.params[:, 0]  # the (s1, 0, 0) part of r
-        rhs = weighted @ (target - affine)
-        y = scipy.sparse.linalg.splu(normal).solve(rhs)
-        control = torch.as_tensor(y.reshape(grid.shape + (3,)) + grid.offset())
+        control = torch.as_tensor(fit_control_points(fn, ControlGrid(n1, n2, x_max, L2), fit_order, periodic_tol))
         device = kwargs.pop("device", None)
         if device is not None:
             control = control.to(device)
@@ -385,28 +370,3 @@ class Membrane(nn.Module):
             vertices=geo.points.detach().cpu().double().numpy(), faces=faces, vertex_attributes=attrs, process=False
         )
 
-
-def _call_surface(fn, s1: torch.Tensor, s2: torch.Tensor, name: str) -> torch.Tensor:
-    out = fn(s1, s2)
-    if not isinstance(out, torch.Tensor):
-        out = torch.as_tensor(np.asarray(out))
-    if out.shape != s1.shape + (3,):
-        raise ValueError(f"{name}(s1, s2) must return shape {tuple(s1.shape) + (3,)}, got {tuple(out.shape)}")
-    out = out.detach().to(torch.float64).cpu()
-    if not torch.isfinite(out).all():
-        raise ValueError(f"{name} returned NaN or infinite values")
-    return out
-
-
-def _check_periodic(fn, grid: ControlGrid, tol: float) -> None:
-    s2 = torch.linspace(0.0, grid.L2, 17, dtype=torch.float64)
-    left = _call_surface(fn, torch.zeros_like(s2), s2, "fn")
-    right = _call_surface(fn, torch.full_like(s2, grid.L1), s2, "fn")
-    shift = torch.tensor([grid.x_max, 0.0, 0.0], dtype=torch.float64)
-    gap = (right - left - shift).abs().max().item()
-    scale = max(grid.x_max, grid.L2, left.abs().max().item())
-    if not math.isfinite(gap) or gap > tol * scale:
-        raise ValueError(
-            f"fn is not periodic as required: fn(L1, s2) - fn(0, s2) must equal (x_max, 0, 0) = "
-            f"({grid.x_max}, 0, 0); the largest deviation is {gap:.3g} nm"
-        )

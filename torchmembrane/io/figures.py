@@ -150,6 +150,46 @@ def _section_legend(ax, main: str, references: dict):
               borderaxespad=0.3, labelspacing=0.25)
 
 
+def _shared_limits(meshes: dict, obstacles: dict, sections: dict, color_quantile: float):
+    """One symmetric colour norm (and its bar's ``extend``) and common 3D and section limits for all panels."""
+    values = np.concatenate([abs(_face_values(m, None)) for m in meshes.values()])
+    limit = max(float(np.quantile(values, color_quantile)), 1e-12)
+    extend = "both" if limit < values.max() else "neither"
+    verts = [m.vertices for m in meshes.values()] + [np.asarray(obstacles[t]) for t in meshes
+                                                      if t in obstacles and len(obstacles[t])]
+    verts = np.concatenate(verts)
+    limits2d = None
+    if sections:
+        prof = np.concatenate([np.asarray(p)[:, 1:] for v in sections.values() for p in v.values()])
+        limits2d = _padded(prof.min(0), prof.max(0))
+    return matplotlib.colors.Normalize(-limit, limit), extend, _padded(verts.min(0), verts.max(0), 0.02), limits2d
+
+
+def _plain_figure(meshes, obstacles, tethered, view, ncols, nrows, cmap, label) -> Figure:
+    """One 3D panel per mesh, each with its own colour bar (the layout without sections or a shared scale)."""
+    fig = Figure(figsize=(4.2 * ncols, 4.0 * nrows))
+    for k, title in enumerate(meshes):
+        ax = fig.add_subplot(nrows, ncols, k + 1, projection="3d")
+        mappable = draw_mesh(ax, meshes[title], obstacles=obstacles.get(title), cmap=cmap, label=label,
+                             tethered=tethered.get(title))
+        ax.view_init(*view)
+        ax.set_title(title, fontsize=10)
+        fig.colorbar(mappable, ax=ax, shrink=0.6, pad=0.12, label=mappable.colorbar_label)
+    fig.tight_layout()
+    return fig
+
+
+def _style_panel(ax, title: str, view) -> None:
+    """Few ticks, small labels close to the axes, the title inside the panel's top left."""
+    ax.view_init(*view)
+    for axis in (ax.xaxis, ax.yaxis, ax.zaxis):
+        axis.set_major_locator(matplotlib.ticker.MaxNLocator(4))
+        axis.labelpad = -2
+        axis.label.set_fontsize(8)
+    ax.tick_params(labelsize=7, pad=-1)
+    ax.set_title(title, fontsize=10, loc="left", y=0.9)
+
+
 def meshes_figure(meshes: dict, obstacles: dict | None = None, view=(25, -60), ncols: int | None = None, *,
                   tethered: dict | None = None, sections: dict | None = None, shared_scale: bool = False,
                   color_quantile: float = 1.0, section_title: str = "section", cmap: str = "coolwarm",
@@ -183,28 +223,9 @@ def meshes_figure(meshes: dict, obstacles: dict | None = None, view=(25, -60), n
     norm = limits3d = limits2d = None
     extend = "neither"
     if shared_scale:
-        values = np.concatenate([abs(_face_values(m, None)) for m in meshes.values()])
-        limit = max(float(np.quantile(values, color_quantile)), 1e-12)
-        extend = "both" if limit < values.max() else "neither"
-        norm = matplotlib.colors.Normalize(-limit, limit)
-        verts = [m.vertices for m in meshes.values()] + [np.asarray(obstacles[t]) for t in titles
-                                                          if t in obstacles and len(obstacles[t])]
-        verts = np.concatenate(verts)
-        limits3d = _padded(verts.min(0), verts.max(0), 0.02)
-        if with_sections:
-            prof = np.concatenate([np.asarray(p)[:, 1:] for v in sections.values() for p in v.values()])
-            limits2d = _padded(prof.min(0), prof.max(0))
+        norm, extend, limits3d, limits2d = _shared_limits(meshes, obstacles, sections, color_quantile)
     if not with_sections and not shared_scale:  # the plain layout: a colour bar per panel
-        fig = Figure(figsize=(4.2 * ncols, 4.0 * nrows))
-        for k, title in enumerate(titles):
-            ax = fig.add_subplot(nrows, ncols, k + 1, projection="3d")
-            mappable = draw_mesh(ax, meshes[title], obstacles=obstacles.get(title), cmap=cmap, label=label,
-                                 tethered=tethered.get(title))
-            ax.view_init(*view)
-            ax.set_title(title, fontsize=10)
-            fig.colorbar(mappable, ax=ax, shrink=0.6, pad=0.12, label=mappable.colorbar_label)
-        fig.tight_layout()
-        return fig
+        return _plain_figure(meshes, obstacles, tethered, view, ncols, nrows, cmap, label)
     panel_w, section_w, row_h, bar_w = 3.9, (3.1 if with_sections else 0.0), 3.1, 1.25
     fig = Figure(figsize=((panel_w + section_w) * ncols + bar_w, row_h * nrows + 0.2))
     right = 1.0 - bar_w / fig.get_figwidth()
@@ -220,13 +241,7 @@ def meshes_figure(meshes: dict, obstacles: dict | None = None, view=(25, -60), n
             ax = fig.add_subplot(cell, projection="3d", computed_zorder=False)
         mappable = draw_mesh(ax, meshes[title], obstacles=obstacles.get(title), cmap=cmap, label=label, norm=norm,
                              tethered=tethered.get(title), view=view, limits=limits3d)
-        ax.view_init(*view)
-        for axis in (ax.xaxis, ax.yaxis, ax.zaxis):
-            axis.set_major_locator(matplotlib.ticker.MaxNLocator(4))
-            axis.labelpad = -2
-            axis.label.set_fontsize(8)
-        ax.tick_params(labelsize=7, pad=-1)
-        ax.set_title(title, fontsize=10, loc="left", y=0.9)
+        _style_panel(ax, title, view)
         if not shared_scale:
             fig.colorbar(mappable, ax=ax, shrink=0.6, pad=0.12, label=mappable.colorbar_label)
         if with_sections and title in sections:

@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from tethered_obstacles import SCENE, fig6_account  # a sibling script: the section 4 account
+from torchmembrane.io.checkpoint import list_checkpoints
 from torchmembrane.io.render import membrane_at
 from torchmembrane.simulation import analysis
 from torchmembrane.simulation.runner import run_scene
@@ -111,7 +112,9 @@ def run_setting(setting: Setting, folder: Path, t_end: float | None = None, prog
     """Run (or reuse) one setting's folder and return its measurements."""
     summary_path = folder / "summary.json"
     if not summary_path.exists():
-        summary = run_scene(setting.scene(t_end=t_end), folder, resume=True, progress=progress)
+        resume = bool(list_checkpoints(folder / "checkpoints"))  # continue an interrupted run, else start afresh
+        summary = run_scene(setting.scene(t_end=t_end), folder, resume=resume, overwrite=not resume,
+                            progress=progress)
         if summary.get("stopped"):
             raise RuntimeError(f"{folder}: the run was stopped at step {summary['step']}; run again to resume")
     summary = json.loads(summary_path.read_text())

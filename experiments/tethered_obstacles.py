@@ -1,7 +1,7 @@
 """The paper's model problem (section 4, Fig. 6): a hairpin membrane around five tethered obstacles.
 
     python experiments/tethered_obstacles.py --out runs/tethered_obstacles [--t-end 3.0] [--n1 17 --n2 25 --q 4]
-                                             [--dtype float64] [--grad-tol 2.5e-3] [--resume] [--no-progress]
+                                             [--dtype float64] [--grad-tol 2.5e-3] [--resume | --overwrite] [--no-progress]
                                              [--threads 1]
 
 The central obstacle moves out at 100 nm/s for 1 s and back at 100 nm/s after.  The run
@@ -170,7 +170,9 @@ def main(argv=None) -> dict:
     parser.add_argument("--q", type=int)
     parser.add_argument("--dtype", choices=("float32", "float64"))
     parser.add_argument("--grad-tol", type=float)
-    parser.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in --out")
+    again = parser.add_mutually_exclusive_group()
+    again.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in --out")
+    again.add_argument("--overwrite", action="store_true", help="replace the run that --out holds")
     parser.add_argument("--no-progress", action="store_true")
     parser.add_argument("--threads", type=int, default=1,
                         help="CPU threads of torch (default 1: faster than 2 on this scene, see README)")
@@ -187,7 +189,7 @@ def main(argv=None) -> dict:
 
 
 def _run(args, scene: Scene) -> dict:
-    summary = run_scene(scene, args.out, resume=args.resume, progress=not args.no_progress)
+    summary = run_scene(scene, args.out, resume=args.resume, overwrite=args.overwrite, progress=not args.no_progress)
     if summary.get("stopped"):
         print(f"stopped at step {summary['step']}; rerun with --resume to continue", file=sys.stderr)
         return summary

@@ -7,6 +7,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 OUT="${1:-runs/main}"
-.venv/bin/python experiments/tethered_obstacles.py --out "$OUT/tethered_obstacles"
+# --overwrite: running the main job again replaces its runs (a run folder holds one run)
+.venv/bin/python experiments/tethered_obstacles.py --out "$OUT/tethered_obstacles" --overwrite
 .venv/bin/python experiments/fit_reference_surfaces.py --out "$OUT/reference"
-.venv/bin/torchmembrane run experiments/scenes/minimal.toml --out "$OUT/minimal"
+.venv/bin/torchmembrane run experiments/scenes/minimal.toml --out "$OUT/minimal" --overwrite

@@ -164,7 +164,7 @@ def test_an_unwritable_out_and_a_folder_that_is_not_a_run_are_one_line_errors(tm
     blocker.write_text("")
     code, stdout, err = run_cli(capsys, "run", scene, "--out", blocker / "run", "--no-progress")
     assert code == 1 and stdout == "" and err.startswith(f"error: {blocker / 'run'}: ") and "Traceback" not in err
-    assert "--resume" in err
+    assert "--resume" not in err  # nothing was checkpointed, so there is nothing to resume
     for command in ("render", "export"):
         code, _, err = run_cli(capsys, command, tmp_path)
         assert code == 2 and err.startswith(f"error: {tmp_path} is not a run folder"), err

@@ -228,8 +228,9 @@ def main(argv=None) -> int:
         return EXIT_FAILED
     except OSError as err:
         where = f"{err.filename}: " if err.filename else ""
-        hint = ("; what was checkpointed is kept: make room (or fix the permissions) and continue with --resume"
-                if args.command == "run" else "")
+        started = args.command == "run" and any((Path(args.out) / "checkpoints").glob("checkpoint_*.pt"))
+        hint = "; what was checkpointed is kept: make room (or fix the permissions) and continue with --resume" \
+            if started else ""
         print(f"error: {where}{err.strerror or err}{hint}", file=sys.stderr)
         return EXIT_FAILED
     except KeyboardInterrupt:

@@ -14,7 +14,6 @@ Run:  python scripts/scene_docs.py            (rewrites docs/scenes.md)
 from __future__ import annotations
 
 import argparse
-import inspect
 import re
 import sys
 import types
@@ -83,8 +82,7 @@ def _validator_functions(metadata) -> list:
 
 def _options(func) -> tuple[str, ...] | None:
     """The options of a :func:`torchmembrane.config.choice` check, or None for another function."""
-    options = inspect.getclosurevars(func).nonlocals.get("options")
-    return tuple(options) if isinstance(options, tuple) and all(isinstance(o, str) for o in options) else None
+    return getattr(func, "options", None)
 
 
 def _is_vector3(metadata) -> bool:

@@ -89,6 +89,7 @@ def choice(*options: str):
             raise PydanticCustomError("choice", "{reason}", {"reason": f"must be one of {listed}, got {value!r}"})
         return value
 
+    check.options = tuple(options)  # for the generated docs (scripts/scene_docs.py)
     return Annotated[str, Strict(), AfterValidator(check)]
 
 

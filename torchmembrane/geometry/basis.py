@@ -222,11 +222,6 @@ class PointBasis:
     def __len__(self) -> int:
         return self.params.shape[0]
 
-    def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> "PointBasis":
-        """A copy on ``device``; ``dtype`` applies to phi and params (index stays int64)."""
-        return PointBasis(self.index.to(device=device), self.phi.to(device=device, dtype=dtype),
-                          self.params.to(device=device, dtype=dtype))
-
 
 def point_basis_torch(grid: ControlGrid, s, dtype: torch.dtype = torch.float64,
                       device: torch.device | str | None = None) -> PointBasis:

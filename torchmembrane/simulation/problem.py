@@ -42,15 +42,25 @@ class ContactPoints:
     """Frozen contact points of the obstacles.
 
     Attributes:
-        params: (M, 2) parameter points s* of the closest surface points.
+        basis: the basis at the parameter points s* of the closest surface points (``params``
+            (M, 2), ``index`` (M, 12), ``phi`` (6, M, 12)), cached for the evaluations.
         images: (M, 3) obstacle images F - k x_max e_x nearest to them.
-        index, phi: (M, 12) and (6, M, 12) basis at s* (cached for the evaluations).
     """
 
-    params: torch.Tensor
+    basis: PointBasis
     images: torch.Tensor
-    index: torch.Tensor
-    phi: torch.Tensor
+
+    @property
+    def params(self) -> torch.Tensor:
+        return self.basis.params
+
+    @property
+    def index(self) -> torch.Tensor:
+        return self.basis.index
+
+    @property
+    def phi(self) -> torch.Tensor:
+        return self.basis.phi
 
 
 class QuasistaticProblem(nn.Module):
@@ -129,8 +139,7 @@ class QuasistaticProblem(nn.Module):
                 images = pts - shift
                 s = _distance.project(mem, images, near.params)
         self.counts["search"] += 1
-        basis = mem.basis.at(s.cpu().double().numpy())  # s2 of a projection lies in [0, L2]
-        return ContactPoints(s, images, basis.index, basis.phi)
+        return ContactPoints(mem.basis.at(s), images)  # s2 of a projection lies in [0, L2]
 
     def freeze(self) -> float:
         """Freeze M* and the contact points at the current shape.
@@ -165,8 +174,7 @@ class QuasistaticProblem(nn.Module):
         """Differentiable Geometry (M points) of the membrane at the frozen contact points."""
         if self.contact is None:
             self.freeze()
-        c = self.contact
-        return self.membrane.evaluate_points(PointBasis(c.index, c.phi, c.params))
+        return self.membrane.evaluate_points(self.contact.basis)
 
     def distances(self, geometry: Geometry | None = None) -> torch.Tensor:
         """Signed distances (M,) at the frozen contact points: (r(s*) - F) . n(s*), > 0 inside."""
@@ -247,7 +255,7 @@ class QuasistaticProblem(nn.Module):
     @torch.no_grad()
     def obstacle_forces(self) -> dict[str, torch.Tensor]:
         """Per obstacle (M,): the distance d (nm), and each obstacle effect's force on the membrane (pN, > 0 pushes)."""
-        d = self.distances(self.membrane())
+        d = self.distances()  # at the frozen contact points: no geometry of the whole surface needed
         out = {"distance": d}
         for effect in self.effects:
             force = effect.obstacle_forces(self, d)

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
 from pathlib import Path
 
@@ -35,7 +36,8 @@ from torchmembrane.io.checkpoint import write_json_atomic
 from torchmembrane.io.figures import save_meshes, section
 from torchmembrane.io.render import membrane_at, read_records, render
 from torchmembrane.simulation import analysis
-from torchmembrane.simulation.runner import run_scene
+from torchmembrane.config import SceneError
+from torchmembrane.simulation.runner import RunFolderError, run_scene
 from torchmembrane.simulation.scene import Scene, load_scene
 
 SCENE = Path(__file__).resolve().parent / "scenes" / "tethered_obstacles.toml"
@@ -204,5 +206,20 @@ def _run(args, scene: Scene) -> dict:
     return summary
 
 
+def exit_code(summary: dict) -> int:
+    """The command line's exit code of a run: 0 done, 3 unconverged steps, 128 + signal when stopped."""
+    if summary.get("stopped"):
+        return 128 + int(signal.Signals[summary["signal"]]) if summary.get("signal") else 1
+    return 3 if summary.get("unconverged_steps") else 0
+
+
 if __name__ == "__main__":
-    main()
+    try:
+        result = main()
+    except (SceneError, RunFolderError) as err:  # bad input: one line on stderr, nothing written
+        print(f"error: {err}", file=sys.stderr)
+        sys.exit(2)
+    if result.get("unconverged_steps"):
+        print(f"error: steps {result['unconverged_steps']} did not converge (records.jsonl has each reason)",
+              file=sys.stderr)
+    sys.exit(exit_code(result))

@@ -122,3 +122,17 @@ def test_tube_probe_refuses_bad_flags(args, message, capsys, load_script):
     with pytest.raises(SystemExit) as exit_info:
         probe.main(args)
     assert exit_info.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_tethered_obstacles_script_refuses_a_used_folder_and_names_unconverged_steps(tmp_path, load_script):
+    script = ROOT / "experiments" / "tethered_obstacles.py"
+    out = tmp_path / "run"
+    (out).mkdir()
+    (out / "scene.json").write_text("{}")  # a folder that holds a run
+    done = subprocess.run([sys.executable, str(script), "--out", str(out), "--t-end", "0.1", "--no-progress"],
+                          capture_output=True, text=True, timeout=600)
+    assert done.returncode == 2 and done.stderr.startswith(f"error: {out} already holds a run"), done.stderr
+    experiment = load_script("experiments/tethered_obstacles.py")
+    assert experiment.exit_code({"unconverged_steps": [3]}) == 3
+    assert experiment.exit_code({"stopped": True, "signal": "SIGTERM"}) == 143
+    assert experiment.exit_code({"unconverged_steps": []}) == 0

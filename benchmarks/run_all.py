@@ -88,6 +88,15 @@ BENCHMARKS: list[Benchmark] = [
         args=(),
         quick_args=("--quick",),
     ),
+    Benchmark(
+        "newton",
+        "bench_newton.py",
+        "Newton with the exact sparse Hessian (solver.method = \"newton\") beside the preconditioned L-BFGS "
+        "(the default) on the section 4 scene, per step with where the time goes, and one Newton step "
+        "against resolution.",
+        args=("--t-end", "0.5"),
+        quick_args=("--quick",),
+    ),
 ]
 
 

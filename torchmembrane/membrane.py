@@ -225,7 +225,15 @@ class Membrane(nn.Module):
 
         ``param_weights`` (M,) default to ones, so ``weights`` is then the area element.
         """
-        derivs = self.basis.evaluate(self.periodic_part(), points)  # (6, M, 3)
+        return self.geometry_at(self.basis.evaluate(self.periodic_part(), points), points, param_weights)
+
+    def geometry_at(self, derivs: torch.Tensor, points: PointBasis,
+                    param_weights: torch.Tensor | None = None) -> Geometry:
+        """Geometry at the M points of ``points`` from the periodic part D (6, M, 3) of r there.
+
+        ``evaluate_points(points)`` is ``geometry_at(D, points)`` with D from the basis; the
+        Newton solver differentiates the contact terms with respect to D.
+        """
         s = points.params
         if param_weights is None:
             param_weights = torch.ones_like(s[:, 0])

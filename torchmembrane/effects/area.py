@@ -38,3 +38,25 @@ class AreaEffect(Effect):
         with torch.enable_grad():
             (grad,) = torch.autograd.grad(problem.membrane().area, x)
         return HessianShare(low_rank=[(2 * self.config.mu_area) ** 0.5 * grad.reshape(-1)])
+
+    def exact_hessian(self, problem) -> HessianShare:
+        """d2/dX2 mu (A - A0)^2 = 2 mu (dA/dX)(dA/dX)^T + 2 mu (A - A0) d2A/dX2 (the second a local density)."""
+        share = self.hessian(problem)
+        with torch.no_grad():
+            slope = 2 * self.config.mu_area * (float(problem.membrane(second_order=False).area) - self.term.target_area)
+        share.densities.append(AreaCurvature(slope))
+        return share
+
+
+class AreaCurvature:
+    """c A as a sum of per-point densities c J w: its Hessian is the curvature part c d2A/dX2 (c = dP/dA)."""
+
+    def __init__(self, slope: float):
+        self.slope = slope
+
+    def __call__(self, geometry) -> torch.Tensor:
+        return self.slope * geometry.weights.sum()
+
+    def area_element_derivatives(self, jac: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """g'(J) = c and g''(J) = 0 for g(J) = c J."""
+        return torch.full_like(jac, self.slope), torch.zeros_like(jac)

@@ -66,10 +66,13 @@ class HessianShare:
     Attributes:
         matrices: sparse (3C, 3C) PSD matrices to add.
         low_rank: vectors u (3C,) whose outer products u u^T are added (Woodbury).
+        densities: functions Geometry -> scalar, sums of per-point densities at the quadrature
+            points whose exact block Hessians are added (the curvature part of a global term).
     """
 
     matrices: list = dataclasses.field(default_factory=list)
     low_rank: list = dataclasses.field(default_factory=list)
+    densities: list = dataclasses.field(default_factory=list)
 
 
 class Effect:
@@ -85,6 +88,9 @@ class Effect:
     #: its terms are sums over quadrature points of densities of D = (r, r_1, r_2, r_11, r_12, r_22),
     #: so the problem includes them in the per-point Hessian blocks of the preconditioner
     local: ClassVar[bool] = False
+    #: its terms are sums over the obstacles of densities of the distances d = (r(s*) - F) . n(s*) at the
+    #: frozen contact points, so the problem includes them in the contact points' exact Hessian blocks
+    contact_local: ClassVar[bool] = False
     #: False for a part of the format that parses but builds nothing yet (a scene using it is refused)
     implemented: ClassVar[bool] = True
 
@@ -106,6 +112,15 @@ class Effect:
     def hessian(self, problem) -> HessianShare | None:
         """Its share of the preconditioner at the current shape; None for local or omitted effects."""
         return None
+
+    def exact_hessian(self, problem) -> HessianShare | None:
+        """Its share of the exact Hessian (the Newton solver's); by default :meth:`hessian`.
+
+        Local and contact-local effects return None: the problem differentiates their terms.
+        """
+        if self.local or self.contact_local:
+            return None
+        return self.hessian(problem)
 
     def force_scale(self, grid) -> float:
         """The largest force (pN) this effect exerts on a membrane of ``grid``; 0 if none of its own."""

@@ -24,6 +24,7 @@ class PushEffect(Effect):
 
     name = "push"
     Config = PushConfig
+    contact_local = True
 
     def build(self, context):
         return {"push": Push(self.config.mu_push)}

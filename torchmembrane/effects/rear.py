@@ -1,11 +1,14 @@
 """The rear boundary in a plane normal to d (section 3.1, Penalty 3; d = (0, cos w, sin w) in section 5.1)."""
 from __future__ import annotations
 
+import numpy as np
+import scipy.sparse
 import torch
 from pydantic import Field, field_validator
 
 from ..config import Config, Positive, Vector3
 from ..energies import RearBoundary
+from ..geometry.basis import point_basis
 from ..optim.preconditioner import point_gram
 from .base import Effect, HessianShare, register_effect
 
@@ -45,3 +48,24 @@ class RearEffect(Effect):
         weights = 2 * self.config.mu_rear * line.weights.cpu().double().numpy()
         direction = self.term.direction.cpu().double().numpy()
         return HessianShare(matrices=[point_gram(problem.membrane.grid, params, weights, direction)])
+
+    def exact_hessian(self, problem) -> HessianShare:
+        """2 mu_rear [sum_k w_k (phi_k phi_k^T) kron (d d^T) - u u^T / W], u = sum_k w_k phi_k kron d.
+
+        With h_k = r(s_k) . d and the mean m = sum_k w_k h_k / W (W = sum_k w_k), the penalty
+        mu_rear sum_k w_k (h_k - m)^2 has the Hessian 2 mu_rear (diag(w) - w w^T / W) in h: a
+        common move of both rear lines along d costs nothing.  The length weights w_k are held
+        (their change with the shape enters with (h_k - m), which vanishes for a planar rear).
+        """
+        share = self.hessian(problem)
+        with torch.no_grad():
+            line = problem.membrane.boundary(problem.points_per_cell)
+        grid = problem.membrane.grid
+        index, phi = point_basis(grid, line.geometry.params.cpu().double().numpy())  # (B, 12), (6, B, 12)
+        w = line.weights.cpu().double().numpy()
+        direction = self.term.direction.cpu().double().numpy()
+        u = np.zeros((grid.num_control, 3))
+        np.add.at(u, index.reshape(-1), (w[:, None] * phi[0]).reshape(-1)[:, None] * direction)
+        u = scipy.sparse.csc_matrix(u.reshape(-1, 1))
+        share.matrices.append(-(2 * self.config.mu_rear / w.sum()) * (u @ u.T))
+        return share

@@ -144,6 +144,7 @@ class TetherEffect(Effect):
 
     name = "tether"
     Config = TetherConfig
+    contact_local = True
 
     def build(self, context):
         return {"tether": Tether(self.config.mu_tether, self.config.f_max)}

@@ -126,5 +126,13 @@ class AreaLocal(nn.Module):
         density = local_area_density(geometry.area_element, ref, self.alpha, self.beta)
         return self.mu_area_local * integrate(density, geometry.weights)
 
+    def area_element_derivatives(self, jac: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """g'(J) and g''(J) (N,) of the density g(J) w, g(J) = mu density(J) J: its Hessian in closed form."""
+        from ..optim.closed_form import scalar_derivatives
+
+        ref = self.reference.to(jac.dtype)
+        return scalar_derivatives(
+            lambda j: self.mu_area_local * local_area_density(j, ref, self.alpha, self.beta) * j, jac)
+
     def extra_repr(self) -> str:
         return f"mu_area_local={self.mu_area_local}, alpha={self.alpha}, beta={self.beta}"

@@ -42,6 +42,32 @@ def block_hessians(local_energy: Callable[[torch.Tensor], torch.Tensor], derivs:
     return 0.5 * (h + h.transpose(1, 2))
 
 
+def definite_lu(mat: scipy.sparse.spmatrix, shift: float = 1e-6, max_tries: int = 12):
+    """Sparse LU of ``mat + tau I``, with tau the smallest tried shift that makes it positive definite.
+
+    The matrix is symmetric: a symmetric ordering and diagonal pivots make the LU an
+    L D L^T, and by Sylvester's law of inertia the signs of diag(U) = D are those of
+    the eigenvalues.  ``tau = shift * mean |diag|`` first, then 1e-4, 1e-3, ... times it
+    (a Levenberg-Marquardt shift) until no pivot is negative or zero.
+
+    Returns:
+        (lu, tau): the factors (scipy SuperLU) and the absolute shift used.
+    """
+    diag = mat.diagonal()
+    scale = max(float(np.mean(np.abs(diag))) if diag.size else 1.0, 1e-300)
+    eye = scipy.sparse.identity(mat.shape[0], format="csc")
+    relative = shift
+    for _ in range(max_tries):
+        tau = relative * scale
+        lu = scipy.sparse.linalg.splu((mat + tau * eye).tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                                      options={"SymmetricMode": True})
+        pivots = lu.U.diagonal()
+        if np.array_equal(lu.perm_r, lu.perm_c) and bool(np.all(pivots > 0)):
+            return lu, tau
+        relative = max(10 * relative, 1e-4)
+    raise np.linalg.LinAlgError(f"no shift up to {tau:.3g} makes the Hessian approximation positive definite")
+
+
 def project_psd(blocks: torch.Tensor) -> torch.Tensor:
     """Blocks (N, n, n) with their negative eigenvalues set to zero."""
     vals, vecs = torch.linalg.eigh(blocks)
@@ -103,6 +129,7 @@ class HessianApproximation:
 
     matrix: scipy.sparse.csc_matrix
     low_rank: np.ndarray | None = None
+    definite: bool = True  # False: P may be indefinite (exact blocks); factorize shifts it until it is not
 
     def factorize(self, reference: torch.Tensor, shift: float = 1e-6,
                   reduction: scipy.sparse.spmatrix | None = None) -> Callable[[torch.Tensor], torch.Tensor]:
@@ -119,10 +146,14 @@ class HessianApproximation:
             reduction = scipy.sparse.csc_matrix(reduction)
             mat = (reduction.T @ mat @ reduction).tocsc()
             u = None if u is None else reduction.T @ u
-        diag = mat.diagonal()
-        scale = float(np.mean(np.abs(diag))) if diag.size else 1.0
-        mat = mat + scipy.sparse.identity(mat.shape[0], format="csc") * (shift * max(scale, 1e-300))
-        lu = scipy.sparse.linalg.splu(mat.tocsc())
+        if self.definite:
+            diag = mat.diagonal()
+            scale = float(np.mean(np.abs(diag))) if diag.size else 1.0
+            mat = mat + scipy.sparse.identity(mat.shape[0], format="csc") * (shift * max(scale, 1e-300))
+            lu = scipy.sparse.linalg.splu(mat.tocsc())
+        else:
+            lu, tau = definite_lu(mat, shift)
+            mat = mat + scipy.sparse.identity(mat.shape[0], format="csc") * tau
         if u is not None:
             pu = lu.solve(u)  # P^{-1} U
             core = np.linalg.inv(np.eye(u.shape[1]) + u.T @ pu)  # (r, r)
@@ -151,8 +182,7 @@ def local_hessian(membrane, local_energy: Callable[[torch.Tensor], torch.Tensor]
     """
     with torch.no_grad():
         derivs = membrane.derivatives()
-    blocks = project_psd(block_hessians(local_energy, derivs))
-    mat = assemble(membrane, blocks)
+    mat = assemble(membrane, project_psd(block_hessians(local_energy, derivs)))
     for m in extra or []:
         mat = mat + m
     u = np.stack([v.detach().cpu().double().numpy() for v in low_rank], axis=1) if low_rank else None

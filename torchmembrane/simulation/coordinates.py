@@ -66,6 +66,12 @@ class ControlPointCoordinates(nn.Module):
     def reduction(self) -> scipy.sparse.spmatrix | None:
         return None
 
+    def directions(self) -> torch.Tensor:
+        """(C, 3, 3): control point j moves along e_x, e_y, e_z (C-order flattening)."""
+        x = self.membrane.control_points
+        eye = torch.eye(3, dtype=x.dtype, device=x.device)
+        return eye.expand(x.shape[0] * x.shape[1], 3, 3)
+
 
 class NormalCoordinates(nn.Module):
     """Normal displacements w of the control points from a base shape (see the module docstring).
@@ -106,6 +112,10 @@ class NormalCoordinates(nn.Module):
         grad = self.membrane.control_points.grad
         self.w.grad = (grad * self.normals).sum(-1) if grad is not None else torch.zeros_like(self.w)
         return out
+
+    def directions(self) -> torch.Tensor:
+        """(C, 1, 3): control point j moves along nu_j (C-order flattening)."""
+        return self.normals.detach().reshape(-1, 1, 3)
 
     def reduction(self) -> scipy.sparse.csc_matrix:
         """V (3C, C): column j holds nu_j in the rows of control point j (C-order flattening)."""

@@ -24,6 +24,8 @@ from __future__ import annotations
 import collections
 import dataclasses
 
+import numpy as np
+import scipy.sparse
 import torch
 from torch import nn
 
@@ -34,6 +36,8 @@ from ..geometry.basis import PointBasis
 from ..geometry.surface import Geometry
 from ..membrane import Membrane
 from ..obstacles import Obstacles
+from ..optim.closed_form import area_element_blocks
+from ..optim.hessian import block_hessians, point_hessian, reduce_matrix
 from ..optim.preconditioner import HessianApproximation, local_hessian
 
 
@@ -100,6 +104,7 @@ class QuasistaticProblem(nn.Module):
         #: second derivatives (and curvatures) only when a term needs them
         self.second_order = any(getattr(t, "needs_second_derivatives", False) for t in self.energy.terms.values())
         self._local = [t for e in self.effects if e.local for t in e.terms.values()]
+        self._contact = [t for e in self.effects if e.contact_local for t in e.terms.values()]
 
     @classmethod
     def of(cls, membrane: Membrane, effects: dict, obstacles: Obstacles | None = None,
@@ -225,6 +230,90 @@ class QuasistaticProblem(nn.Module):
             return 0.0 * derivs.sum()
         inputs = EnergyInputs(geometry=geo, frozen_geometry=self.frozen_geometry)
         return torch.stack([t(inputs) for t in self._local]).sum()
+
+    def contact_energy(self, derivs: torch.Tensor) -> torch.Tensor:
+        """Sum of the contact-local effects' terms as a function of D (6, M, 3) at the frozen contact points."""
+        geo = self.membrane.geometry_at(derivs, self.contact.basis)
+        d = _distance.normal_plane_distance(geo.points, geo.normals, self.contact.images)
+        inputs = EnergyInputs(geometry=geo, distances=d, tethered=self.obstacles.tethered, obstacles=self.obstacles)
+        return torch.stack([t(inputs) for t in self._contact]).sum()
+
+    def _element_points(self):
+        """The quadrature points in (orientation, cell, point) order, so that the P points of one
+        element are consecutive: (order (N,), phi (6, N, 12), index (N, 12)), cached per device and dtype."""
+        basis = self.membrane.basis
+        key = (basis.phi.device, basis.phi.dtype)
+        if getattr(self, "_element_cache", (None,))[0] != key:
+            two, p, e = 2, basis.points_per_triangle, basis.num_cells
+            order = torch.arange(two * p * e, device=basis.phi.device).reshape(two, p, e).transpose(1, 2).reshape(-1)
+            phi = basis.phi.detach().reshape(two, 6, p, 12).permute(1, 0, 2, 3)[:, :, None]
+            phi = phi.expand(6, two, e, p, 12).reshape(6, -1, 12)
+            index = basis.index.permute(0, 2, 1)[:, :, None].expand(two, e, p, 12).reshape(-1, 12)
+            self._element_cache = (key, (order, phi, index))
+        return self._element_cache[1]
+
+    def exact_hessian(self, directions: torch.Tensor, reduction=None) -> HessianApproximation:
+        """The Hessian of the energy in the unknowns, with the frozen state held (optim.hessian).
+
+        Exact for the local effects' terms and the contact-local ones (their block Hessians
+        at the quadrature and the contact points) and for every share an effect gives in
+        :meth:`Effect.exact_hessian` (the global area's rank one and its curvature density,
+        the rear and edge penalties); the frozen forces (pull, pressure) are linear in X.
+
+        Args:
+            directions: (C, m, 3) the unknowns' directions (coordinates.directions()).
+            reduction: V (3C, C m), the same map as a sparse matrix, for the shares given in X.
+        """
+        self.counts["hessian"] += 1
+        mem, basis = self.membrane, self.membrane.basis
+        n = directions.shape[0] * directions.shape[1]
+        matrices, low_rank, densities = [], [], []  # matrices in X (3C, 3C)
+        reduced = []  # matrices in the unknowns (n, n)
+        for effect in self.effects:
+            share = effect.exact_hessian(self)
+            if share is not None:
+                matrices += share.matrices
+                low_rank += share.low_rank
+                densities += share.densities
+        if self._local or densities:
+            with torch.no_grad():
+                derivs = mem.derivatives()
+                full = torch.stack(mem._with_affine(derivs, basis.params[:, 0]))  # D with r = (s1, 0, 0) + ...
+            # closed-form blocks where a term has them (optim.closed_form): its own, or for a density
+            # g(J) w of the area element J alone its g' and g''; autograd for the rest
+            closed = [t for t in self._local + densities if hasattr(t, "hessian_blocks")]
+            of_jac = [t for t in self._local + densities if hasattr(t, "area_element_derivatives")]
+            traced = [t for t in self._local if t not in closed and t not in of_jac]
+            traced_densities = [f for f in densities if f not in closed and f not in of_jac]
+
+            def energy(d):
+                geo = mem.geometry_from_periodic(d)
+                inputs = EnergyInputs(geometry=geo, frozen_geometry=self.frozen_geometry)
+                return sum(t(inputs) for t in traced) + sum(f(geo) for f in traced_densities)
+
+            blocks = sum(t.hessian_blocks(full, basis.param_weights) for t in closed) if closed else 0.0
+            if of_jac:
+                jac = torch.linalg.vector_norm(torch.linalg.cross(full[1], full[2], dim=-1), dim=-1)
+                slope, curvature = (sum(parts) for parts in zip(*(t.area_element_derivatives(jac) for t in of_jac)))
+                blocks = blocks + area_element_blocks(full, basis.param_weights, slope, curvature)
+            if traced or traced_densities:
+                blocks = blocks + block_hessians(energy, derivs)
+            order, phi, index = self._element_points()
+            reduced.append(point_hessian(blocks[order], phi, index, directions, group=basis.points_per_triangle))
+        if self._contact and self.contact is not None and self.contact.params.shape[0]:
+            cb = self.contact.basis
+            with torch.no_grad():
+                derivs = basis.evaluate(mem.periodic_part(), cb)
+            reduced.append(point_hessian(block_hessians(self.contact_energy, derivs), cb.phi, cb.index, directions))
+        mat = scipy.sparse.csc_matrix((n, n))
+        for m in reduced + [reduce_matrix(m, reduction) for m in matrices]:
+            mat = mat + m
+        u = None
+        if low_rank:
+            u = np.stack([v.detach().cpu().double().numpy() for v in low_rank], axis=1)
+            if reduction is not None:
+                u = np.asarray(scipy.sparse.csc_matrix(reduction).T @ u)
+        return HessianApproximation(mat.tocsc(), u, definite=False)
 
     def preconditioner(self, shift: float = 1e-6, reduction=None):
         """``apply(v) ~ H^{-1} v``: :meth:`hessian` factorized (``reduction`` (3C, n) maps it to other unknowns)."""

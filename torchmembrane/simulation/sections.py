@@ -246,6 +246,9 @@ class SolverConfig(Config):
             element's shape) or "area" (even area), iterations and fidelity.
     """
 
+    method: choice("lbfgs", "newton") = Field("lbfgs", description=(
+        '"newton": one Newton step with the exact sparse Hessian per outer iteration; "lbfgs": inner '
+        "preconditioned L-BFGS minimizations to the tolerance (simulation.solver)"))
     max_iter: Count = Field(200, description="L-BFGS iterations per outer iteration")
     grad_tol: Positive = Field(1e-6, description="dimensionless: converged when the largest gradient component "
                                                  "|dE/dX| is below grad_tol times the scene's force scale (the "

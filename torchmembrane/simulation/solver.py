@@ -25,9 +25,12 @@ import math
 import torch
 
 from ..optim import PreconditionedLBFGS
+from ..optim.linesearch import backtracking
 from .coordinates import ControlPointCoordinates, NormalCoordinates
 from .problem import QuasistaticProblem
 from .sections import SolverConfig
+
+REUSE_FACTOR = 0.0  # Newton: the Hessian is reused while |g| falls at least this much per step (0: never)
 
 COORDINATES = {"normal": NormalCoordinates, "control_points": ControlPointCoordinates}
 
@@ -92,6 +95,33 @@ def _inner_step(optimizer, closure, tol: float) -> _Inner:
     return _Inner(done < group["max_iter"], done, state["func_evals"] - evals, 0)
 
 
+def _newton_step(apply, coords, closure, energy: float) -> _Inner:
+    """One Newton step from the current point (w = 0 after a rebase): d = -H^-1 g, then backtracking.
+
+    ``apply(g) = H^-1 g`` with H the exact Hessian in the unknowns (QuasistaticProblem.exact_hessian),
+    shifted until positive definite; the step starts at t = 1, where the quadratic model has its minimum.
+    """
+    params = coords.parameter
+    g = params.grad.detach().reshape(-1).clone()
+    d = -apply(g)
+    slope = float(torch.dot(g, d))
+    if not slope < 0:  # the shifted Hessian is definite, so only round-off gets here
+        d, slope = -g, -float(torch.dot(g, g))
+    start = params.detach().clone()
+
+    def phi(t: float) -> float:
+        with torch.no_grad():
+            params.copy_(start + t * d.view_as(params))
+        return float(closure()[0])
+
+    ls = backtracking(phi, energy, slope, step=1.0)
+    if not ls.ok:
+        with torch.no_grad():
+            params.copy_(start)
+        closure()
+    return _Inner(ls.ok, 1, ls.evaluations + (0 if ls.ok else 1), ls.evaluations)
+
+
 def solve(problem: QuasistaticProblem, optimizer, config: SolverConfig, coordinates=None) -> SolveSummary:
     """Fixed-point iteration with inner minimizations (see the module docstring).
 
@@ -111,7 +141,7 @@ def solve(problem: QuasistaticProblem, optimizer, config: SolverConfig, coordina
         return coords.closure(problem.closure)
 
     preconditioned = hasattr(optimizer, "set_preconditioner")
-    hessian, inner, moved = None, None, math.inf
+    hessian, inner, moved, last_grad = None, None, math.inf, math.inf
     for outer in range(config.max_outer + 1):
         moved = problem.freeze()
         coords.rebase()
@@ -128,6 +158,18 @@ def solve(problem: QuasistaticProblem, optimizer, config: SolverConfig, coordina
             return out
         if outer == config.max_outer:
             break
+        if config.method == "newton":
+            # the Hessian of the last build is kept while each step cuts |g| by 4 or more (a chord step
+            # then costs one solve with the old factors), else rebuilt
+            if hessian is None or not inner.converged or grad > REUSE_FACTOR * last_grad:
+                hessian = problem.exact_hessian(coords.directions(), coords.reduction()).factorize(params)
+            last_grad = grad
+            step = inner = _newton_step(hessian, coords, closure, float(total))
+            out.outer_iterations += 1
+            out.iterations += step.iterations
+            out.evaluations += step.evaluations
+            out.line_search_steps += step.line_search_steps
+            continue
         if preconditioned:
             if hessian is None or not inner.converged:  # rebuilt only when the last inner solve ran out of
                 hessian = problem.hessian()             # iterations; else re-mapped to the re-based unknowns

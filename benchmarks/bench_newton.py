@@ -1,0 +1,125 @@
+"""Newton with the exact sparse Hessian against the preconditioned L-BFGS, per quasistatic step.
+
+    python benchmarks/bench_newton.py [--threads 1] [--t-end 0.5] [--quick]
+
+Two tables from one run:
+
+1. the section 4 scene (tethered_obstacles.toml) from its relaxation to ``--t-end``, once
+   with ``solver.method = "lbfgs"`` (the shipped default) and once with ``"newton"``, one
+   after the other in this process: wall time per step, energy evaluations per step, and
+   where the time goes (energy + gradient evaluations, Hessian or preconditioner builds,
+   sparse factorizations, the re-parametrization before each step, the distance search,
+   the rest);
+2. scaling: the time of one Newton step (relaxation, then one 0.1 s step) against the
+   number of unknowns.
+
+Each part's time is measured by wrapping the function that does it; a part called inside
+another (the re-parametrization's own factorization) counts for the outer one, so the
+parts do not overlap and "rest" is the step's wall time minus them.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--t-end", type=float, default=0.5)
+    parser.add_argument("--quick", action="store_true")
+    args = parser.parse_args(argv)
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[var] = str(args.threads)
+
+    import time
+    from collections import defaultdict
+    from pathlib import Path
+
+    import torch
+
+    from torchmembrane.optim import preconditioner
+    from torchmembrane.simulation import problem as problem_module
+    from torchmembrane.simulation import remesh
+    from torchmembrane.simulation.build import build
+    from torchmembrane.simulation.loop import Simulation
+    from torchmembrane.simulation.scene import Scene, load_scene
+
+    torch.set_num_threads(args.threads)
+    clock = defaultdict(float)
+    active = []  # the timed calls in progress: only the outermost one counts
+
+    def timed(owner, name, label):
+        original = getattr(owner, name)
+
+        def wrapper(*a, **k):
+            if active:
+                return original(*a, **k)
+            active.append(label)
+            start = time.perf_counter()
+            try:
+                return original(*a, **k)
+            finally:
+                clock[label] += time.perf_counter() - start
+                active.pop()
+
+        setattr(owner, name, wrapper)
+
+    P = problem_module.QuasistaticProblem
+    timed(P, "closure", "evaluations")
+    timed(P, "exact_hessian", "Hessian")
+    timed(P, "hessian", "Hessian")
+    timed(preconditioner.HessianApproximation, "factorize", "factorization")
+    timed(remesh.Reparametrizer, "step", "re-parametrization")
+    timed(P, "contacts", "distances")
+
+    scene_path = Path(__file__).resolve().parents[1] / "experiments" / "scenes" / "tethered_obstacles.toml"
+    base = load_scene(scene_path).to_dict()
+    if args.quick:
+        base["membrane"].update(n1=9, n2=13)
+    t_end = 0.1 if args.quick else args.t_end
+
+    parts = ["evaluations", "Hessian", "factorization", "re-parametrization", "distances"]
+    print(f"Section 4 scene, {base['membrane']['n1']} x {base['membrane']['n2']}, relaxation and steps to "
+          f"t = {t_end:g} s; per step (s), the relaxation included as one step:\n")
+    print("| method | steps | wall / step (s) | / lbfgs | evaluations / step | outer iterations / step | "
+          + " | ".join(parts) + " | rest | converged | energy at the end (pN nm) |")
+    print("|---" * (9 + len(parts)) + "|")
+    reference = None
+    for method in ("lbfgs", "newton"):
+        run = build(Scene.from_dict(base))
+        sim = Simulation(run, t_end=t_end, settings=run.settings.model_copy(update={"method": method}))
+        clock.clear()
+        start = time.perf_counter()
+        records = list(sim)
+        wall = time.perf_counter() - start
+        n = len(records)
+        spent = {k: clock[k] for k in parts}
+        rest = wall - sum(spent.values())
+        per = wall / n
+        reference = reference or per
+        print(f"| {method} | {n} | {per:.3f} | {per / reference:.2f} | "
+              f"{sum(r.evaluations for r in records) / n:.1f} | {sum(r.outer_iterations for r in records) / n:.1f} | "
+              + " | ".join(f"{spent[k] / n:.3f}" for k in parts)
+              + f" | {rest / n:.3f} | {sum(r.converged for r in records)}/{n} | {records[-1].energy:.4f} |")
+
+    print("\nOne Newton step (the 0.1 s step after the relaxation) against resolution:\n")
+    print("| n1 x n2 | unknowns | step (s) | evaluations | Hessian (s) | evaluations (s) | re-parametrization (s) |")
+    print("|---|---|---|---|---|---|---|")
+    grids = [(9, 13)] if args.quick else [(9, 13), (13, 19), (17, 25), (25, 37), (33, 49)]
+    for n1, n2 in grids:
+        data = {**base, "membrane": {**base["membrane"], "n1": n1, "n2": n2}}
+        run = build(Scene.from_dict(data))
+        sim = Simulation(run, t_end=0.1, settings=run.settings.model_copy(update={"method": "newton"}))
+        sim.step()
+        clock.clear()
+        start = time.perf_counter()
+        record = sim.step()
+        wall = time.perf_counter() - start
+        unknowns = (n1 - 1) * (n2 + 2)
+        print(f"| {n1} x {n2} | {unknowns} | {wall:.3f} | {record.evaluations} | {clock['Hessian']:.3f} | "
+              f"{clock['evaluations']:.3f} | {clock['re-parametrization']:.3f} |")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,162 @@
+"""The exact sparse Hessian and the Newton solver: closed forms against autograd, the assembled
+Hessian against the full autograd Hessian of the problem, the definite shift, and a Newton
+solve that lands where the L-BFGS solve does."""
+from __future__ import annotations
+
+import copy
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+import scipy.sparse
+import torch
+from torch.func import functional_call
+
+import torchmembrane as tm
+from torchmembrane.energies import AreaLocal, Bending
+from torchmembrane.optim.closed_form import area_element_blocks, bending_blocks
+from torchmembrane.optim.hessian import block_hessians
+from torchmembrane.optim.preconditioner import definite_lu
+from torchmembrane.simulation.analysis import hausdorff_distance
+from torchmembrane.testing import perturbed_membrane
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def full_derivatives(mem):
+    with torch.no_grad():
+        return torch.stack(mem._with_affine(mem.derivatives(), mem.basis.params[:, 0]))
+
+
+def test_closed_form_bending_blocks_equal_the_autograd_ones():
+    mem = perturbed_membrane(6, 6, amplitude=8.0, seed=3)
+    with torch.no_grad():
+        derivs = mem.derivatives()
+    term = Bending(82.0)
+    auto = block_hessians(lambda d: term(mem.geometry_from_periodic(d)), derivs)
+    closed = bending_blocks(full_derivatives(mem), mem.basis.param_weights, 82.0)
+    assert float(auto.abs().max()) > 1e-3  # a curved sheet: the blocks are not trivially zero
+    assert torch.allclose(closed, auto, rtol=0, atol=1e-12 * float(auto.abs().max()))
+
+
+def test_closed_form_area_element_blocks_equal_the_autograd_ones_outside_the_band():
+    mem = perturbed_membrane(6, 6, amplitude=8.0, seed=4)
+    with torch.no_grad():
+        geo = mem()
+    # a reference area element that puts points below alpha, inside the band and above beta
+    factors = torch.tensor([3.0, 1.0, 0.3], dtype=geo.area_element.dtype).repeat(geo.area_element.shape[0] // 3 + 1)
+    term = AreaLocal(1e-3, geo.area_element * factors[: geo.area_element.shape[0]], 0.5, 2.0)
+    with torch.no_grad():
+        derivs = mem.derivatives()
+    auto = block_hessians(lambda d: term(mem.geometry_from_periodic(d)), derivs)
+    full = full_derivatives(mem)
+    jac = torch.linalg.vector_norm(torch.linalg.cross(full[1], full[2], dim=-1), dim=-1)
+    slope, curvature = term.area_element_derivatives(jac)
+    closed = area_element_blocks(full, mem.basis.param_weights, slope, curvature)
+    assert float(auto.abs().max()) > 1e-6
+    assert torch.allclose(closed, auto, rtol=0, atol=1e-12 * float(auto.abs().max()))
+
+
+def small_tethered(n1=9, n2=13) -> tm.Scene:
+    data = tomllib.loads((ROOT / "experiments" / "scenes" / "tethered_obstacles.toml").read_text())
+    data = copy.deepcopy(data)
+    data["membrane"].update(n1=n1, n2=n2)
+    return tm.Scene.from_dict(data)
+
+
+def autograd_hessian(problem, coords, drop=()):
+    """The dense Hessian in w of the problem's energy without the named terms, by autograd."""
+    base, nu = coords.base.clone(), coords.normals.clone()
+
+    def energy(w):
+        x = base + w.reshape(base.shape[:-1])[..., None] * nu
+        total, parts = functional_call(problem, {"membrane.control_points": x}, ())
+        return total - sum((parts[name] for name in drop), torch.zeros((), dtype=total.dtype))
+
+    w0 = torch.zeros(base.shape[0] * base.shape[1], dtype=base.dtype)
+    return torch.autograd.functional.hessian(energy, w0, vectorize=True)
+
+
+def dense(approx) -> torch.Tensor:
+    mat = torch.tensor(approx.matrix.toarray())
+    if approx.low_rank is not None:
+        mat = mat + torch.tensor(approx.low_rank @ approx.low_rank.T)
+    return mat
+
+
+@pytest.fixture(scope="module")
+def stepped():
+    """A small section 4 run, relaxed and one step on: bending, area, area_local, push, tether, pull, rear."""
+    run = tm.build(small_tethered())
+    sim = tm.Simulation(run, t_end=0.2)
+    sim.step()
+    sim.step()
+    coords = sim.coordinates
+    run.problem.freeze()
+    coords.rebase()
+    return run.problem, coords
+
+
+def test_the_assembled_hessian_is_the_autograd_hessian_of_every_exact_term(stepped):
+    problem, coords = stepped
+    rear = [e for e in problem.effects if e.name == "rear"]
+    effects = problem.effects
+    problem.effects = [e for e in effects if e.name != "rear"]
+    try:
+        mine = dense(problem.exact_hessian(coords.directions(), coords.reduction()))
+    finally:
+        problem.effects = effects
+    reference = autograd_hessian(problem, coords, drop=("rear",))
+    assert rear and float(reference.abs().max()) > 1.0
+    assert torch.allclose(mine, reference, rtol=0, atol=1e-10 * float(reference.abs().max()))
+
+
+def test_the_rear_share_holds_only_the_length_weights(stepped):
+    """The rear penalty's exact share misses only the change of the length elements with the shape."""
+    problem, coords = stepped
+    full = dense(problem.exact_hessian(coords.directions(), coords.reduction()))
+    reference = autograd_hessian(problem, coords)
+    gauss_newton = dense(problem.hessian().__class__(
+        coords.reduction().T @ problem.hessian().matrix @ coords.reduction(),
+        None if problem.hessian().low_rank is None else coords.reduction().T @ problem.hessian().low_rank))
+    exact_error = float((full - reference).abs().max())
+    assert exact_error < 1e-5 * float(reference.abs().max())
+    assert exact_error < 0.01 * float((gauss_newton - reference).abs().max())  # far closer than the old blocks
+
+
+def test_definite_lu_shifts_an_indefinite_matrix_until_its_pivots_are_positive():
+    rng = np.random.default_rng(0)
+    a = rng.standard_normal((30, 30))
+    a = a + a.T
+    lowest = np.linalg.eigvalsh(a)[0]
+    assert lowest < 0
+    lu, tau = definite_lu(scipy.sparse.csc_matrix(a))
+    assert tau > -lowest  # only a shift beyond the lowest eigenvalue makes it definite
+    x = lu.solve(np.ones(30))
+    assert np.allclose((a + tau * np.eye(30)) @ x, np.ones(30))
+    spd = scipy.sparse.csc_matrix(a + (1 - lowest) * np.eye(30))
+    assert definite_lu(spd, shift=1e-6)[1] == pytest.approx(1e-6 * np.abs(spd.diagonal()).mean())
+
+
+def test_newton_converges_to_the_shape_a_hundred_fold_tighter_tolerance_gives():
+    """Newton's state is converged in shape, not only in |g|: the tolerance leaves it where a tighter one
+    puts it, with a fraction of the L-BFGS evaluations.  (The L-BFGS states at the shipped tolerance lie
+    a few nm away along a soft mode and move with the tolerance; see docs/model.md.)"""
+    scene = small_tethered()
+    ends = {}
+    for label, update in (("lbfgs", {}), ("newton", {"method": "newton"}),
+                          ("tight", {"method": "newton", "grad_tol": 1e-5})):
+        run = tm.build(scene)
+        records = list(tm.Simulation(run, t_end=0.2, settings=run.settings.model_copy(update=update)))
+        assert all(r.converged for r in records), label
+        ends[label] = (run.problem.membrane, records)
+    assert sum(r.evaluations for r in ends["newton"][1]) < 0.5 * sum(r.evaluations for r in ends["lbfgs"][1])
+    assert hausdorff_distance(ends["newton"][0], ends["tight"][0]) < 0.05
+
+
+def test_the_method_is_validated_by_the_scene():
+    data = tomllib.loads((ROOT / "experiments" / "scenes" / "minimal.toml").read_text())
+    data.setdefault("solver", {})["method"] = "newtn"
+    with pytest.raises(tm.SceneError, match="method"):
+        tm.Scene.from_dict(data)

@@ -1,0 +1,175 @@
+"""Closed-form per-point Hessian blocks of the bending and area densities (for optim.hessian).
+
+The autograd blocks (optim.hessian.block_hessians) take 18 Hessian-vector products
+through the whole geometry; these take a few dozen batched tensor products.  With
+a = r_1, b = r_2, the first fundamental form E = a.a, F = a.b, G = b.b and
+phi = E G - F^2 = |a x b|^2 = J^2, and the triple products T_v = (a x b) . v for
+v = r_11, r_12, r_22:
+
+* bending, 2 mu H^2 J w with H = -N / (2 J^3) and N = G T_11 - 2 F T_12 + E T_22:
+
+      f = (mu w / 2) N^2 phi^(-5/2),
+      grad^2 f = (mu w / 2) [2 phi^-5/2 gN gN^T + 2 N phi^-5/2 HN - 5 N phi^-7/2 (gN gphi^T + gphi gN^T)
+                             - 5/2 N^2 phi^-7/2 Hphi + 35/4 N^2 phi^-9/2 gphi gphi^T];
+
+* a density g(J) w of the area element J alone (the local area penalty, the area's
+  curvature part):
+
+      grad^2 (g(J) w) = w [g''(J) gJ gJ^T + g'(J) HJ],  gJ = gphi / (2J),  HJ = Hphi / (2J) - gphi gphi^T / (4 J^3).
+
+Gradients are (N, 6, 3) over the six quantities (r, r_1, r_2, r_11, r_12, r_22), Hessians
+(N, 6, 3, 6, 3); neither density depends on r itself.
+"""
+from __future__ import annotations
+
+import torch
+
+A, B, P, Q, S = 1, 2, 3, 4, 5  # slots of r_1, r_2, r_11, r_12, r_22 in D
+
+
+def _levi_civita(like: torch.Tensor) -> torch.Tensor:
+    eps = torch.zeros(3, 3, 3, dtype=like.dtype, device=like.device)
+    for i, j, k in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
+        eps[i, j, k], eps[j, i, k] = 1.0, -1.0
+    return eps
+
+
+class _Blocks:
+    """Builds sum W C W^T + structured 3 x 3 blocks, the form every Hessian here takes.
+
+    W (N, 18, r) holds gradients as columns, C (N, r, r) their symmetric coefficients; the
+    blocks are identity or cross-product matrices at a few (slot, slot) places.
+    """
+
+    def __init__(self, derivs: torch.Tensor, rank: int):
+        n = derivs.shape[1]
+        self.w = derivs.new_zeros((n, 6, 3, rank))
+        self.c = derivs.new_zeros((n, rank, rank))
+        self.extra = derivs.new_zeros((6, 6, n, 3, 3))  # (slot, slot, point, xyz, xyz): contiguous blocks
+
+    def pair(self, i: int, j: int, x: torch.Tensor) -> None:
+        """Add x (w_i w_j^T + w_j w_i^T), or x w_i w_i^T for i = j."""
+        self.c[:, i, j] += x
+        if i != j:
+            self.c[:, j, i] += x
+
+    def block(self, i: int, j: int, m: torch.Tensor) -> None:
+        """Add the (N, 3, 3) block m at (i, j) and its transpose at (j, i)."""
+        self.extra[i, j] += m
+        self.extra[j, i] += m.transpose(1, 2)
+
+    def identity(self, i: int, j: int, x: torch.Tensor) -> None:
+        """Add x I at (i, j) (and at (j, i) for i != j)."""
+        m = x[:, None, None] * torch.eye(3, dtype=x.dtype, device=x.device)
+        if i == j:
+            self.extra[i, i] += m
+        else:
+            self.block(i, j, m)
+
+    def result(self) -> torch.Tensor:
+        n = self.c.shape[0]
+        w = self.w.reshape(n, 18, -1)
+        return torch.baddbmm(self.extra.permute(2, 0, 3, 1, 4).reshape(n, 18, 18), w @ self.c, w.transpose(1, 2))
+
+
+def _metric(blocks: _Blocks, derivs: torch.Tensor, cols: tuple[int, int, int, int], scale: torch.Tensor):
+    """Fill the columns g_phi, g_E, g_F, g_G of W and add scale * Hess(phi); returns E, F, G, phi.
+
+    Hess(phi) = G H_E + E H_G - 2 F H_F + g_E g_G^T + g_G g_E^T - 2 g_F g_F^T with
+    H_E = 2 I at (r_1, r_1), H_G = 2 I at (r_2, r_2), H_F = I at (r_1, r_2) and (r_2, r_1).
+    """
+    a, b = derivs[A], derivs[B]
+    e, f, g = (a * a).sum(-1), (a * b).sum(-1), (b * b).sum(-1)
+    c_phi, c_e, c_f, c_g = cols
+    w = blocks.w
+    w[:, A, :, c_e], w[:, A, :, c_f], w[:, B, :, c_f], w[:, B, :, c_g] = 2 * a, b, a, 2 * b
+    w[:, :, :, c_phi] = g[:, None, None] * w[:, :, :, c_e] + e[:, None, None] * w[:, :, :, c_g] \
+        - 2 * f[:, None, None] * w[:, :, :, c_f]
+    blocks.pair(c_e, c_g, scale)
+    blocks.pair(c_f, c_f, -2 * scale)
+    blocks.identity(A, A, 2 * scale * g)
+    blocks.identity(B, B, 2 * scale * e)
+    blocks.identity(A, B, -2 * scale * f)
+    return e, f, g, e * g - f**2
+
+
+def bending_blocks(derivs: torch.Tensor, weights: torch.Tensor, mu_bend: float) -> torch.Tensor:
+    """(N, 18, 18) Hessians in D of 2 mu H^2 J w at each point (weights w: (N,) parameter weights).
+
+    With kappa = mu w / 2 and the coefficients alpha = 2 kappa phi^-5/2, beta = alpha N,
+    gamma = -5 kappa N phi^-7/2, delta = -5/2 kappa N^2 phi^-7/2, eps = 35/4 kappa N^2 phi^-9/2:
+
+        grad^2 f = alpha gN gN^T + gamma (gN gphi^T + gphi gN^T) + eps gphi gphi^T + delta Hphi + beta HN,
+        HN = sum_v [c_v HT_v + T_v Hc_v + gc_v gT_v^T + gT_v gc_v^T],  (c_v, v) = (G, r_11), (-2F, r_12), (E, r_22),
+
+    with gT_v = (r_2 x v, v x r_1, r_1 x r_2) in (r_1, r_2, v) and HT_v the Levi-Civita blocks of
+    det(r_1, r_2, v) = eps_ijk a_i b_j v_k.
+    """
+    a, b = derivs[A], derivs[B]
+    eps3 = _levi_civita(a)
+    cross = torch.linalg.cross(a, b, dim=-1)
+    blocks = _Blocks(derivs, 8)  # columns: gN, gphi, gE, gF, gG, gT_11, gT_12, gT_22
+    # the metric part first with a placeholder scale, then the coefficients once N is known
+    e, f, g = (a * a).sum(-1), (a * b).sum(-1), (b * b).sum(-1)
+    phi = e * g - f**2
+    t = [(cross * derivs[slot]).sum(-1) for slot in (P, Q, S)]
+    big_n = g * t[0] - 2 * f * t[1] + e * t[2]
+    kappa = 0.5 * mu_bend * weights
+    p52 = phi ** -2.5
+    alpha, beta = 2 * kappa * p52, 2 * kappa * big_n * p52
+    gamma = -5 * kappa * big_n * phi ** -3.5
+    delta = -2.5 * kappa * big_n**2 * phi ** -3.5
+    eps = 8.75 * kappa * big_n**2 * phi ** -4.5
+    _metric(blocks, derivs, (1, 2, 3, 4), delta)
+    w = blocks.w
+    coefs = ((g, 4, 1.0), (-2 * f, 3, -2.0), (e, 2, 1.0))  # (c_v, column of g c_v / factor, factor)
+    w_sum = torch.zeros_like(a)
+    for k, (slot, (coef, col, factor)) in enumerate(zip((P, Q, S), coefs)):
+        v = derivs[slot]
+        col_t = 5 + k
+        w[:, A, :, col_t] = torch.linalg.cross(b, v, dim=-1)
+        w[:, B, :, col_t] = torch.linalg.cross(v, a, dim=-1)
+        w[:, slot, :, col_t] = cross
+        w[:, :, :, 0] += coef[:, None, None] * w[:, :, :, col_t] + factor * t[k][:, None, None] * w[:, :, :, col]
+        blocks.pair(col, col_t, factor * beta)  # beta (gc_v gT_v^T + gT_v gc_v^T), gc_v = factor g_col
+        w_sum = w_sum + (beta * coef)[:, None] * v
+        blocks.block(A, slot, (beta * coef)[:, None, None] * torch.einsum("ijk,nj->nik", eps3, b))
+        blocks.block(B, slot, (beta * coef)[:, None, None] * torch.einsum("ijk,ni->njk", eps3, a))
+    blocks.block(A, B, torch.einsum("ijk,nk->nij", eps3, w_sum))
+    # beta sum_v T_v Hc_v: Hc = H_G (2 I at r_2 r_2), -2 H_F, H_E (2 I at r_1 r_1)
+    blocks.identity(B, B, 2 * beta * t[0])
+    blocks.identity(A, B, -2 * beta * t[1])
+    blocks.identity(A, A, 2 * beta * t[2])
+    blocks.pair(0, 0, alpha)
+    blocks.pair(0, 1, gamma)
+    blocks.pair(1, 1, eps)
+    return blocks.result()
+
+
+def area_element_blocks(derivs: torch.Tensor, weights: torch.Tensor, slope: torch.Tensor,
+                        curvature: torch.Tensor) -> torch.Tensor:
+    """(N, 18, 18) Hessians in D of g(J) w, given g'(J) (``slope``) and g''(J) (``curvature``), each (N,).
+
+    With gJ = gphi / (2J) and HJ = Hphi / (2J) - gphi gphi^T / (4 J^3):
+    w g'' gJ gJ^T + w g' HJ = (w g'' / (4 J^2) - w g' / (4 J^3)) gphi gphi^T + (w g' / (2J)) Hphi.
+    """
+    a, b = derivs[A], derivs[B]
+    jac = torch.linalg.vector_norm(torch.linalg.cross(a, b, dim=-1), dim=-1)
+    blocks = _Blocks(derivs, 4)  # columns: gphi, gE, gF, gG
+    _metric(blocks, derivs, (0, 1, 2, 3), weights * slope / (2 * jac))
+    blocks.pair(0, 0, weights * (curvature / (4 * jac**2) - slope / (4 * jac**3)))
+    return blocks.result()
+
+
+def scalar_derivatives(g, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """g'(x) and g''(x) (each like x) of an elementwise function g, by autograd on the values."""
+    x = x.detach().clone().requires_grad_(True)
+    with torch.enable_grad():
+        (first,) = torch.autograd.grad(g(x).sum(), x, create_graph=True)
+        if not first.requires_grad:  # g is linear
+            return first.detach(), torch.zeros_like(x)
+        (second,) = torch.autograd.grad(first.sum(), x)
+    return first.detach(), second.detach()
+
+
+__all__ = ["area_element_blocks", "bending_blocks", "scalar_derivatives"]

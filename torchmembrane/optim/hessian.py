@@ -1,0 +1,105 @@
+"""The exact sparse Hessian of per-point energy densities, assembled in the solver's unknowns.
+
+A term that is a sum over points of a density of the point's 18 numbers
+D_i = (r, r_1, r_2, r_11, r_12, r_22)(s_i) has a Hessian in D that is block diagonal,
+one 18 x 18 block H_i per point (:func:`block_hessians`, all blocks from one batched
+pass).  With r(s_i) = sum_k phi_k(s_i) X_{j_k} and unknowns u that move control point j
+along m directions, X_j = X_j^base + sum_a u_{j,a} v_{j,a}, the chain rule maps the
+block to the 12 m unknowns of the point's control points,
+
+    K_i = Psi_i^T H_i Psi_i,    Psi_i[(d, c), (k, a)] = phi_{d,k}(s_i) (v_{j_k, a})_c,   (18, 12 m)
+
+and the Hessian is sum_i K_i scattered to the rows and columns of those unknowns
+(:func:`assemble`).  X is linear in u, so nothing else enters: this is the exact Hessian
+of the densities, indefinite where they are (a shift makes it definite, see
+optim.preconditioner.definite_lu).  For the normal displacements m = 1 (v = nu), for
+free control points m = 3 (v = e_x, e_y, e_z).
+"""
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+import scipy.sparse
+import torch
+
+
+def block_hessians(energy: Callable[[torch.Tensor], torch.Tensor], derivs: torch.Tensor) -> torch.Tensor:
+    """Per-point Hessians (N, 18, 18) of a sum of per-point densities of D (6, N, 3).
+
+    The 18 Hessian-vector products with the probes e_k repeated at every point give
+    column k of every block; they run as one batched backward pass.
+    """
+    d = derivs.detach().clone().requires_grad_(True)
+    n = derivs.shape[1]
+    probes = torch.zeros((18,) + tuple(derivs.shape), dtype=derivs.dtype, device=derivs.device)
+    k = torch.arange(18, device=derivs.device)
+    probes[k, k // 3, :, k % 3] = 1.0  # probe k: e_(k % 3) in quantity k // 3 at every point
+    with torch.enable_grad():
+        (grad,) = torch.autograd.grad(energy(d), d, create_graph=True)
+        if not grad.requires_grad:  # the energy is linear in D
+            return torch.zeros(n, 18, 18, dtype=derivs.dtype, device=derivs.device)
+        (hv,) = torch.autograd.grad(grad, d, probes, is_grads_batched=True, allow_unused=True)
+    h = hv.detach().permute(2, 1, 3, 0).reshape(n, 18, 18)  # (N, row (d, c), column k)
+    return 0.5 * (h + h.transpose(1, 2))
+
+
+def reduced_blocks(phi: torch.Tensor, index: torch.Tensor, blocks: torch.Tensor,
+                   directions: torch.Tensor) -> torch.Tensor:
+    """K_i = Psi_i^T H_i Psi_i (M, 12 m, 12 m): the blocks in the unknowns (see the module docstring).
+
+    Args:
+        phi: (6, M, 12) basis quantities at the points; index: (M, 12) their control points.
+        blocks: (M, 18, 18) Hessians in D, rows and columns ordered (quantity, xyz).
+        directions: (C, m, 3) the directions v_{j, a} of each control point's unknowns.
+    """
+    m = directions.shape[1]
+    v = directions[index]  # (M, 12, m, 3)
+    psi = phi.permute(1, 0, 2)[:, :, None, :, None] * v.permute(0, 3, 1, 2)[:, None]  # (M, 6, 3, 12, m)
+    psi = psi.reshape(phi.shape[1], 18, 12 * m)
+    return psi.transpose(1, 2) @ blocks @ psi
+
+
+def assemble(index: torch.Tensor, matrices: torch.Tensor, m: int, n: int) -> scipy.sparse.csc_matrix:
+    """sum_i of the (12 m, 12 m) matrices scattered to the unknowns of their control points, (n, n).
+
+    Args:
+        index: (M, 12) control points of each matrix; unknown a of control point j is j m + a.
+        matrices: (M, 12 m, 12 m).
+    """
+    dof = (index[..., None] * m + torch.arange(m, device=index.device)).reshape(index.shape[0], -1)  # (M, 12 m)
+    rows = dof[:, :, None].expand(matrices.shape)
+    cols = dof[:, None, :].expand(matrices.shape)
+    return scipy.sparse.coo_matrix(
+        (matrices.reshape(-1).detach().cpu().double().numpy(),
+         (rows.reshape(-1).cpu().numpy(), cols.reshape(-1).cpu().numpy())), shape=(n, n)).tocsc()
+
+
+def point_hessian(blocks: torch.Tensor, phi: torch.Tensor, index: torch.Tensor, directions: torch.Tensor,
+                  group: int = 1) -> scipy.sparse.csc_matrix:
+    """The Hessian (n, n) in the unknowns of a sum of per-point densities with the blocks (M, 18, 18) in D.
+
+    Args:
+        blocks: (M, 18, 18) the densities' Hessians in D (block_hessians, or closed forms);
+            phi (6, M, 12), index (M, 12) the points' basis.
+        directions: (C, m, 3) the unknowns' directions; n = C m.
+        group: consecutive runs of this many points share their control points (the
+            quadrature points of one element): their matrices are summed before the scatter.
+    """
+    mats = reduced_blocks(phi, index, blocks, directions)
+    if group > 1:
+        mats = mats.reshape(-1, group, *mats.shape[1:]).sum(1)
+        index = index[::group]
+    m = directions.shape[1]
+    return assemble(index, mats, m, directions.shape[0] * m)
+
+
+def reduce_matrix(matrix: scipy.sparse.spmatrix, reduction: scipy.sparse.spmatrix | None) -> scipy.sparse.csc_matrix:
+    """V^T M V for a matrix M (3C, 3C) in the control points and unknowns X = X_base + V u."""
+    if reduction is None:
+        return scipy.sparse.csc_matrix(matrix)
+    reduction = scipy.sparse.csc_matrix(reduction)
+    return (reduction.T @ matrix @ reduction).tocsc()
+
+
+__all__ = ["assemble", "block_hessians", "point_hessian", "reduce_matrix", "reduced_blocks"]

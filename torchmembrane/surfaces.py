@@ -12,7 +12,6 @@ import math
 
 import numpy as np
 import torch
-from scipy.integrate import quad
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,10 +59,14 @@ class SinusoidalSheet:
             d1, d2 = self._profile(x)
             return d2**2 / (4 * (1 + d1**2) ** 2.5)
 
+        from scipy.integrate import quad
+
         return self.L2 * quad(f, 0, self.L1, epsabs=0, epsrel=1e-13, limit=400)[0]
 
     @functools.cached_property
     def area(self) -> float:
+        from scipy.integrate import quad
+
         return self.L2 * quad(lambda x: math.sqrt(1 + self._profile(x)[0] ** 2), 0, self.L1, epsabs=0, epsrel=1e-13, limit=400)[0]
 
 

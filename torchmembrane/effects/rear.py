@@ -40,6 +40,13 @@ class RearEffect(Effect):
     def build(self, context):
         return {"rear": RearBoundary(self.config.mu_rear, self.config.direction)}
 
+    def _line_basis(self, problem, params: np.ndarray):
+        """point_basis at the rear lines' samples, kept while they stay (they are fixed in s)."""
+        key = (params.shape, params.tobytes())
+        if getattr(self, "_basis_key", None) != key:
+            self._basis_key, self._basis = key, point_basis(problem.membrane.grid, params)
+        return self._basis
+
     def hessian(self, problem) -> HessianShare:
         """The local part 2 mu_rear sum_k w_k (phi_k phi_k^T) kron (d d^T) of the penalty."""
         with torch.no_grad():
@@ -47,7 +54,8 @@ class RearEffect(Effect):
         params = line.geometry.params.cpu().double().numpy()
         weights = 2 * self.config.mu_rear * line.weights.cpu().double().numpy()
         direction = self.term.direction.cpu().double().numpy()
-        return HessianShare(matrices=[point_gram(problem.membrane.grid, params, weights, direction)])
+        return HessianShare(matrices=[point_gram(problem.membrane.grid, params, weights, direction,
+                                                 basis=self._line_basis(problem, params))])
 
     def exact_hessian(self, problem) -> HessianShare:
         """2 mu_rear [sum_k w_k (phi_k phi_k^T) kron (d d^T) - u u^T / W], u = sum_k w_k phi_k kron d.
@@ -61,7 +69,7 @@ class RearEffect(Effect):
         with torch.no_grad():
             line = problem.membrane.boundary(problem.points_per_cell)
         grid = problem.membrane.grid
-        index, phi = point_basis(grid, line.geometry.params.cpu().double().numpy())  # (B, 12), (6, B, 12)
+        index, phi = self._line_basis(problem, line.geometry.params.cpu().double().numpy())  # (B, 12), (6, B, 12)
         w = line.weights.cpu().double().numpy()
         direction = self.term.direction.cpu().double().numpy()
         u = np.zeros((grid.num_control, 3))

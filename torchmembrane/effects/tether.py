@@ -28,7 +28,7 @@ from ..config import Config, Flag, Positive
 from ..energies import Tether
 from ..process import Event, Process, StepContext
 from .base import Effect, HessianShare, register_effect
-from .contacts import contact_gram
+from .contacts import contact_gram, move_surface_at_contacts
 
 REFINE_FRACTION = 0.8  # cut steps while a tether's tension is above this fraction of F_max
 REFINE_SUBSTEPS = 4  # into this many
@@ -56,12 +56,8 @@ def follow_engaged_tethers(problem, term: Tether, new_points: torch.Tensor) -> i
     """Move the surface at every engaged tether by its obstacle's coming move; returns how many moved.
 
     A tether is engaged when it is tethered and 0 < d < d_c at the contact point s*
-    (re-projected here).  For an obstacle moving by Delta, the control points of the
-    contact's element get the least-norm change that moves r(s*) by Delta,
-
-        Delta X_j = phi_j(s*) Delta / sum_k phi_k(s*)^2,
-
-    a predictor that keeps the shape on the branch that depends continuously on time
+    (re-projected here).  For an obstacle moving by Delta, r(s*) moves by Delta
+    (contacts.move_surface_at_contacts), a predictor that keeps the shape on the branch that depends continuously on time
     (paper, section 2) when an obstacle moves further in one step than the cap length.
     """
     obstacles = problem.obstacles
@@ -72,14 +68,7 @@ def follow_engaged_tethers(problem, term: Tether, new_points: torch.Tensor) -> i
     engaged = tethered & (d > 0) & (d < d_c)
     delta = new_points - obstacles.points
     engaged &= torch.linalg.vector_norm(delta, dim=-1) > 0
-    if not bool(engaged.any()):
-        return 0
-    phi = problem.contact.phi[0][engaged]  # (K, 12) basis values at s*
-    index = problem.contact.index[engaged]  # (K, 12)
-    change = phi[..., None] * (delta[engaged] / (phi**2).sum(-1, keepdim=True))[:, None, :]  # (K, 12, 3)
-    flat = problem.membrane.control_points.view(-1, 3)
-    flat.index_add_(0, index.reshape(-1), change.reshape(-1, 3))
-    return int(engaged.sum())
+    return move_surface_at_contacts(problem, engaged, delta)
 
 
 class TetherPredictor(Process):

@@ -34,11 +34,10 @@ class Bending(nn.Module):
             raise ValueError("Bending needs the curvature: evaluate the membrane with second_order=True")
         return integrate(bending_density(geometry.mean_curvature, self.mu_bend), geometry.weights)
 
-    def hessian_blocks(self, derivs: torch.Tensor, param_weights: torch.Tensor) -> torch.Tensor:
-        """(N, 18, 18) exact Hessians of the density in D (6, N, 3) at the quadrature points (optim.closed_form)."""
-        from ..optim.closed_form import bending_blocks
-
-        return bending_blocks(derivs, param_weights, self.mu_bend)
+    @property
+    def bending_modulus(self) -> float:
+        """mu_bend: the Newton solver's Hessian of this term is then in closed form (optim.closed_form)."""
+        return self.mu_bend
 
     def extra_repr(self) -> str:
         return f"mu_bend={self.mu_bend}"

@@ -9,8 +9,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib
-from matplotlib.figure import Figure  # the object API: no pyplot, no global backend switch
 import numpy as np
 import torch
 
@@ -18,6 +16,23 @@ TETHERED_COLOR = (184 / 255, 115 / 255, 51 / 255)  # bronze
 FREE_COLOR = (192 / 255, 192 / 255, 192 / 255)  # silver
 DEFAULT_LABEL = "mean curvature H (1/nm)"
 
+
+
+def _matplotlib():
+    """matplotlib with the parts used here, imported on first use (it took half of the package's import)."""
+    import matplotlib
+    import matplotlib.cm
+    import matplotlib.colors
+    import matplotlib.ticker
+
+    return matplotlib
+
+
+def _figure(**kwargs):
+    """A matplotlib Figure: the object API, no pyplot, no global backend switch."""
+    from matplotlib.figure import Figure
+
+    return Figure(**kwargs)
 
 def section(membrane, s1: float | None = None, samples: int = 241) -> np.ndarray:
     """Points (samples, 3) of the surface along the parameter line s1 = const, s2 from 0 to L2.
@@ -63,6 +78,7 @@ def draw_mesh(ax, mesh, values=None, obstacles=None, cmap="coolwarm", label=DEFA
     The surface collection carries the norm and colour map (``collection.norm``).
     Returns the ScalarMappable for a colour bar.
     """
+    matplotlib = _matplotlib()
     face_values = _face_values(mesh, values)
     if norm is None:
         limit = max(abs(face_values).max(), 1e-12)
@@ -152,6 +168,7 @@ def _section_legend(ax, main: str, references: dict):
 
 def _shared_limits(meshes: dict, obstacles: dict, sections: dict, color_quantile: float):
     """One symmetric colour norm (and its bar's ``extend``) and common 3D and section limits for all panels."""
+    matplotlib = _matplotlib()
     values = np.concatenate([abs(_face_values(m, None)) for m in meshes.values()])
     limit = max(float(np.quantile(values, color_quantile)), 1e-12)
     extend = "both" if limit < values.max() else "neither"
@@ -165,9 +182,9 @@ def _shared_limits(meshes: dict, obstacles: dict, sections: dict, color_quantile
     return matplotlib.colors.Normalize(-limit, limit), extend, _padded(verts.min(0), verts.max(0), 0.02), limits2d
 
 
-def _plain_figure(meshes, obstacles, tethered, view, ncols, nrows, cmap, label) -> Figure:
+def _plain_figure(meshes, obstacles, tethered, view, ncols, nrows, cmap, label) -> "matplotlib.figure.Figure":
     """One 3D panel per mesh, each with its own colour bar (the layout without sections or a shared scale)."""
-    fig = Figure(figsize=(4.2 * ncols, 4.0 * nrows))
+    fig = _figure(figsize=(4.2 * ncols, 4.0 * nrows))
     for k, title in enumerate(meshes):
         ax = fig.add_subplot(nrows, ncols, k + 1, projection="3d")
         mappable = draw_mesh(ax, meshes[title], obstacles=obstacles.get(title), cmap=cmap, label=label,
@@ -181,6 +198,7 @@ def _plain_figure(meshes, obstacles, tethered, view, ncols, nrows, cmap, label) 
 
 def _style_panel(ax, title: str, view) -> None:
     """Few ticks, small labels close to the axes, the title inside the panel's top left."""
+    matplotlib = _matplotlib()
     ax.view_init(*view)
     for axis in (ax.xaxis, ax.yaxis, ax.zaxis):
         axis.set_major_locator(matplotlib.ticker.MaxNLocator(4))
@@ -193,7 +211,7 @@ def _style_panel(ax, title: str, view) -> None:
 def meshes_figure(meshes: dict, obstacles: dict | None = None, view=(25, -60), ncols: int | None = None, *,
                   tethered: dict | None = None, sections: dict | None = None, shared_scale: bool = False,
                   color_quantile: float = 1.0, section_title: str = "section", cmap: str = "coolwarm",
-                  label: str = DEFAULT_LABEL) -> Figure:
+                  label: str = DEFAULT_LABEL) -> "matplotlib.figure.Figure":
     """A figure with one 3D panel per titled mesh (colour: mean curvature).
 
     Args:
@@ -227,7 +245,7 @@ def meshes_figure(meshes: dict, obstacles: dict | None = None, view=(25, -60), n
     if not with_sections and not shared_scale:  # the plain layout: a colour bar per panel
         return _plain_figure(meshes, obstacles, tethered, view, ncols, nrows, cmap, label)
     panel_w, section_w, row_h, bar_w = 3.9, (3.1 if with_sections else 0.0), 3.1, 1.25
-    fig = Figure(figsize=((panel_w + section_w) * ncols + bar_w, row_h * nrows + 0.2))
+    fig = _figure(figsize=((panel_w + section_w) * ncols + bar_w, row_h * nrows + 0.2))
     right = 1.0 - bar_w / fig.get_figwidth()
     cells = fig.add_gridspec(nrows, ncols, left=0.0, right=right, bottom=0.04, top=0.95, wspace=0.08, hspace=0.12)
     mappable = None

@@ -3,10 +3,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib
-from matplotlib.figure import Figure  # the object API: no pyplot, no global backend switch
 
-from .figures import save_meshes
+from .figures import _figure, save_meshes
 from .records import read_records
 from .trajectory import membrane_at, read_trajectory, step_paths
 
@@ -22,7 +20,7 @@ def render(folder: Path | str, snapshots: int = 6) -> list[Path]:
     t = [r["time"] for r in records]
     paths = []
 
-    fig = Figure(figsize=(6.5, 4))
+    fig = _figure(figsize=(6.5, 4))
     ax = fig.subplots()
     for name in records[0]["parts"]:
         ax.plot(t, [r["parts"][name] for r in records], label=name)
@@ -35,7 +33,7 @@ def render(folder: Path | str, snapshots: int = 6) -> list[Path]:
     paths.append(out / "energies.png")
     fig.savefig(paths[-1], dpi=110)
 
-    fig = Figure(figsize=(9, 3.5))
+    fig = _figure(figsize=(9, 3.5))
     axes = fig.subplots(1, 2)
     axes[0].plot(t, [r["iterations"] for r in records], label="L-BFGS iterations")
     axes[0].plot(t, [r["line_search_steps"] for r in records], label="line-search evaluations")
@@ -50,7 +48,7 @@ def render(folder: Path | str, snapshots: int = 6) -> list[Path]:
     fig.savefig(paths[-1], dpi=110)
 
     if records[0]["obstacle_forces"]:
-        fig = Figure(figsize=(6.5, 4))
+        fig = _figure(figsize=(6.5, 4))
         ax = fig.subplots()
         forces = list(zip(*[r["obstacle_forces"] for r in records]))
         for i, f in enumerate(forces):

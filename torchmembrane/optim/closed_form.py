@@ -93,72 +93,88 @@ def _metric(blocks: _Blocks, derivs: torch.Tensor, cols: tuple[int, int, int, in
     return e, f, g, e * g - f**2
 
 
-def bending_blocks(derivs: torch.Tensor, weights: torch.Tensor, mu_bend: float) -> torch.Tensor:
-    """(N, 18, 18) Hessians in D of 2 mu H^2 J w at each point (weights w: (N,) parameter weights).
+def surface_blocks(derivs: torch.Tensor, weights: torch.Tensor, mu_bend: float = 0.0,
+                   slope: torch.Tensor | None = None, curvature: torch.Tensor | None = None) -> torch.Tensor:
+    """(N, 18, 18) Hessians in D of 2 mu_bend H^2 J w + g(J) w at each point, in one pass.
 
-    With kappa = mu w / 2 and the coefficients alpha = 2 kappa phi^-5/2, beta = alpha N,
+    Args:
+        derivs: (6, N, 3) D with r_1 = e_x + ... (``membrane._with_affine``); weights: (N,)
+            parameter weights w.
+        mu_bend: the bending modulus (0: no bending part).
+        slope, curvature: g'(J) and g''(J) (N,) of a density of the area element (None: none).
+
+    Bending, with kappa = mu w / 2, alpha = 2 kappa phi^-5/2, beta = alpha N,
     gamma = -5 kappa N phi^-7/2, delta = -5/2 kappa N^2 phi^-7/2, eps = 35/4 kappa N^2 phi^-9/2:
 
         grad^2 f = alpha gN gN^T + gamma (gN gphi^T + gphi gN^T) + eps gphi gphi^T + delta Hphi + beta HN,
         HN = sum_v [c_v HT_v + T_v Hc_v + gc_v gT_v^T + gT_v gc_v^T],  (c_v, v) = (G, r_11), (-2F, r_12), (E, r_22),
 
     with gT_v = (r_2 x v, v x r_1, r_1 x r_2) in (r_1, r_2, v) and HT_v the Levi-Civita blocks of
-    det(r_1, r_2, v) = eps_ijk a_i b_j v_k.
+    det(r_1, r_2, v) = eps_ijk a_i b_j v_k.  The area density adds, with gJ = gphi / (2J) and
+    HJ = Hphi / (2J) - gphi gphi^T / (4 J^3),
+
+        w g'' gJ gJ^T + w g' HJ = (w g'' / (4 J^2) - w g' / (4 J^3)) gphi gphi^T + (w g' / (2J)) Hphi,
+
+    so both share the columns gphi, gE, gF, gG and the Hphi term.
     """
     a, b = derivs[A], derivs[B]
-    eps3 = _levi_civita(a)
-    cross = torch.linalg.cross(a, b, dim=-1)
-    blocks = _Blocks(derivs, 8)  # columns: gN, gphi, gE, gF, gG, gT_11, gT_12, gT_22
-    # the metric part first with a placeholder scale, then the coefficients once N is known
+    bending = mu_bend != 0.0
+    blocks = _Blocks(derivs, 8 if bending else 4)  # columns: gphi, gE, gF, gG [, gN, gT_11, gT_12, gT_22]
     e, f, g = (a * a).sum(-1), (a * b).sum(-1), (b * b).sum(-1)
     phi = e * g - f**2
-    t = [(cross * derivs[slot]).sum(-1) for slot in (P, Q, S)]
-    big_n = g * t[0] - 2 * f * t[1] + e * t[2]
-    kappa = 0.5 * mu_bend * weights
-    p52 = phi ** -2.5
-    alpha, beta = 2 * kappa * p52, 2 * kappa * big_n * p52
-    gamma = -5 * kappa * big_n * phi ** -3.5
-    delta = -2.5 * kappa * big_n**2 * phi ** -3.5
-    eps = 8.75 * kappa * big_n**2 * phi ** -4.5
-    _metric(blocks, derivs, (1, 2, 3, 4), delta)
-    w = blocks.w
-    coefs = ((g, 4, 1.0), (-2 * f, 3, -2.0), (e, 2, 1.0))  # (c_v, column of g c_v / factor, factor)
-    w_sum = torch.zeros_like(a)
-    for k, (slot, (coef, col, factor)) in enumerate(zip((P, Q, S), coefs)):
-        v = derivs[slot]
-        col_t = 5 + k
-        w[:, A, :, col_t] = torch.linalg.cross(b, v, dim=-1)
-        w[:, B, :, col_t] = torch.linalg.cross(v, a, dim=-1)
-        w[:, slot, :, col_t] = cross
-        w[:, :, :, 0] += coef[:, None, None] * w[:, :, :, col_t] + factor * t[k][:, None, None] * w[:, :, :, col]
-        blocks.pair(col, col_t, factor * beta)  # beta (gc_v gT_v^T + gT_v gc_v^T), gc_v = factor g_col
-        w_sum = w_sum + (beta * coef)[:, None] * v
-        blocks.block(A, slot, (beta * coef)[:, None, None] * torch.einsum("ijk,nj->nik", eps3, b))
-        blocks.block(B, slot, (beta * coef)[:, None, None] * torch.einsum("ijk,ni->njk", eps3, a))
-    blocks.block(A, B, torch.einsum("ijk,nk->nij", eps3, w_sum))
-    # beta sum_v T_v Hc_v: Hc = H_G (2 I at r_2 r_2), -2 H_F, H_E (2 I at r_1 r_1)
-    blocks.identity(B, B, 2 * beta * t[0])
-    blocks.identity(A, B, -2 * beta * t[1])
-    blocks.identity(A, A, 2 * beta * t[2])
-    blocks.pair(0, 0, alpha)
-    blocks.pair(0, 1, gamma)
-    blocks.pair(1, 1, eps)
+    hphi = torch.zeros_like(phi)  # the coefficient of Hphi
+    gphi2 = torch.zeros_like(phi)  # the coefficient of gphi gphi^T
+    if slope is not None:
+        jac = phi.sqrt()
+        hphi = hphi + weights * slope / (2 * jac)
+        gphi2 = gphi2 + weights * (curvature / (4 * jac**2) - slope / (4 * jac**3))
+    if bending:
+        eps3 = _levi_civita(a)
+        cross = torch.linalg.cross(a, b, dim=-1)
+        t = [(cross * derivs[slot]).sum(-1) for slot in (P, Q, S)]
+        big_n = g * t[0] - 2 * f * t[1] + e * t[2]
+        kappa = 0.5 * mu_bend * weights
+        p52 = phi ** -2.5
+        alpha, beta = 2 * kappa * p52, 2 * kappa * big_n * p52
+        gamma = -5 * kappa * big_n * phi ** -3.5
+        hphi = hphi - 2.5 * kappa * big_n**2 * phi ** -3.5
+        gphi2 = gphi2 + 8.75 * kappa * big_n**2 * phi ** -4.5
+    _metric(blocks, derivs, (0, 1, 2, 3), hphi)
+    blocks.pair(0, 0, gphi2)
+    if bending:
+        w = blocks.w
+        coefs = ((g, 3, 1.0), (-2 * f, 2, -2.0), (e, 1, 1.0))  # (c_v, column of g c_v / factor, factor)
+        w_sum = torch.zeros_like(a)
+        for k, (slot, (coef, col, factor)) in enumerate(zip((P, Q, S), coefs)):
+            v = derivs[slot]
+            col_t = 5 + k
+            w[:, A, :, col_t] = torch.linalg.cross(b, v, dim=-1)
+            w[:, B, :, col_t] = torch.linalg.cross(v, a, dim=-1)
+            w[:, slot, :, col_t] = cross
+            w[:, :, :, 4] += coef[:, None, None] * w[:, :, :, col_t] + factor * t[k][:, None, None] * w[:, :, :, col]
+            blocks.pair(col, col_t, factor * beta)  # beta (gc_v gT_v^T + gT_v gc_v^T), gc_v = factor g_col
+            w_sum = w_sum + (beta * coef)[:, None] * v
+            blocks.block(A, slot, (beta * coef)[:, None, None] * torch.einsum("ijk,nj->nik", eps3, b))
+            blocks.block(B, slot, (beta * coef)[:, None, None] * torch.einsum("ijk,ni->njk", eps3, a))
+        blocks.block(A, B, torch.einsum("ijk,nk->nij", eps3, w_sum))
+        # beta sum_v T_v Hc_v: Hc = H_G (2 I at r_2 r_2), -2 H_F, H_E (2 I at r_1 r_1)
+        blocks.identity(B, B, 2 * beta * t[0])
+        blocks.identity(A, B, -2 * beta * t[1])
+        blocks.identity(A, A, 2 * beta * t[2])
+        blocks.pair(4, 4, alpha)
+        blocks.pair(4, 0, gamma)
     return blocks.result()
+
+
+def bending_blocks(derivs: torch.Tensor, weights: torch.Tensor, mu_bend: float) -> torch.Tensor:
+    """(N, 18, 18) Hessians in D of 2 mu H^2 J w at each point (:func:`surface_blocks`)."""
+    return surface_blocks(derivs, weights, mu_bend)
 
 
 def area_element_blocks(derivs: torch.Tensor, weights: torch.Tensor, slope: torch.Tensor,
                         curvature: torch.Tensor) -> torch.Tensor:
-    """(N, 18, 18) Hessians in D of g(J) w, given g'(J) (``slope``) and g''(J) (``curvature``), each (N,).
-
-    With gJ = gphi / (2J) and HJ = Hphi / (2J) - gphi gphi^T / (4 J^3):
-    w g'' gJ gJ^T + w g' HJ = (w g'' / (4 J^2) - w g' / (4 J^3)) gphi gphi^T + (w g' / (2J)) Hphi.
-    """
-    a, b = derivs[A], derivs[B]
-    jac = torch.linalg.vector_norm(torch.linalg.cross(a, b, dim=-1), dim=-1)
-    blocks = _Blocks(derivs, 4)  # columns: gphi, gE, gF, gG
-    _metric(blocks, derivs, (0, 1, 2, 3), weights * slope / (2 * jac))
-    blocks.pair(0, 0, weights * (curvature / (4 * jac**2) - slope / (4 * jac**3)))
-    return blocks.result()
+    """(N, 18, 18) Hessians in D of g(J) w, given g'(J) (``slope``) and g''(J) (``curvature``), each (N,)."""
+    return surface_blocks(derivs, weights, 0.0, slope, curvature)
 
 
 def scalar_derivatives(g, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -172,4 +188,4 @@ def scalar_derivatives(g, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return first.detach(), second.detach()
 
 
-__all__ = ["area_element_blocks", "bending_blocks", "scalar_derivatives"]
+__all__ = ["area_element_blocks", "bending_blocks", "scalar_derivatives", "surface_blocks"]

@@ -84,6 +84,30 @@ class PreconditionedLBFGS(torch.optim.Optimizer):
         self._precondition: Callable[[torch.Tensor], torch.Tensor] | None = None
         self.last_result: SolveResult | None = None
 
+    def add_param_group(self, param_group: dict) -> None:
+        """Add a group of parameters (tensors) with the defaults filled in.
+
+        The same checks as ``torch.optim.Optimizer.add_param_group``, without its dynamo
+        guard: importing torch._dynamo on the first call took 1.5 s, a third of a short
+        run's start (issue 16).
+        """
+        if not isinstance(param_group, dict):
+            raise TypeError(f"param_group must be a dict, got {type(param_group).__name__}")
+        params = param_group["params"]
+        if isinstance(params, set):
+            raise TypeError("parameters must be an ordered collection (a list), not a set")
+        params = [params] if isinstance(params, torch.Tensor) else list(params)
+        for p in params:
+            if not isinstance(p, torch.Tensor):
+                raise TypeError(f"the optimizer takes tensors, got {torch.typename(p)}")
+            if not p.is_leaf:
+                raise ValueError("can't optimize a non-leaf tensor")
+        seen = {id(p) for group in self.param_groups for p in group["params"]}
+        if any(id(p) in seen for p in params) or len({id(p) for p in params}) != len(params):
+            raise ValueError("a parameter appears in more than one group (or twice)")
+        group = {**self.defaults, **param_group, "params": params}
+        self.param_groups.append(group)
+
     # ----------------------------------------------------------- flat views
     def _gather(self) -> torch.Tensor:
         return torch.cat([p.detach().reshape(-1) for p in self._params])

@@ -94,7 +94,8 @@ def assemble(membrane, blocks: torch.Tensor) -> scipy.sparse.csc_matrix:
     return mat.tocsc()
 
 
-def point_gram(grid, params: np.ndarray, weights: np.ndarray, directions: np.ndarray) -> scipy.sparse.csc_matrix:
+def point_gram(grid, params: np.ndarray, weights: np.ndarray, directions: np.ndarray,
+               basis: tuple[np.ndarray, np.ndarray] | None = None) -> scipy.sparse.csc_matrix:
     """Sparse (3C, 3C) matrix sum_k w_k (phi_k phi_k^T) kron (d_k d_k^T) of the values at parameter points.
 
     The Gauss-Newton Hessian of  sum_k w_k (r(s_k) . d_k)^2 / 2  with respect to the control
@@ -102,10 +103,11 @@ def point_gram(grid, params: np.ndarray, weights: np.ndarray, directions: np.nda
 
     Args:
         params: (M, 2) parameter points; weights: (M,); directions: (3,) or (M, 3).
+        basis: ``point_basis(grid, params)`` when the caller keeps it for fixed points.
     """
     from ..geometry.basis import point_basis
 
-    index, phi = point_basis(grid, params)  # (M, 12), (6, M, 12)
+    index, phi = point_basis(grid, params) if basis is None else basis  # (M, 12), (6, M, 12)
     val = phi[0]  # (M, 12)
     directions = np.broadcast_to(np.asarray(directions, dtype=np.float64), (len(params), 3))
     dd = directions[:, :, None] * directions[:, None, :]  # (M, 3, 3)

@@ -36,7 +36,7 @@ from ..geometry.basis import PointBasis
 from ..geometry.surface import Geometry
 from ..membrane import Membrane
 from ..obstacles import Obstacles
-from ..optim.closed_form import area_element_blocks
+from ..optim.closed_form import surface_blocks
 from ..optim.hessian import block_hessians, point_hessian, reduce_matrix
 from ..optim.preconditioner import HessianApproximation, local_hessian
 
@@ -279,27 +279,33 @@ class QuasistaticProblem(nn.Module):
             with torch.no_grad():
                 derivs = mem.derivatives()
                 full = torch.stack(mem._with_affine(derivs, basis.params[:, 0]))  # D with r = (s1, 0, 0) + ...
-            # closed-form blocks where a term has them (optim.closed_form): its own, or for a density
-            # g(J) w of the area element J alone its g' and g''; autograd for the rest
-            closed = [t for t in self._local + densities if hasattr(t, "hessian_blocks")]
+            # closed-form blocks (optim.closed_form) for a term with a ``bending_modulus`` and for a
+            # density g(J) w of the area element alone (``area_element_derivatives``: g', g''), in one
+            # pass; autograd blocks for the rest.  Computed in element order (see _element_points).
+            bending = [t for t in self._local if hasattr(t, "bending_modulus")]
             of_jac = [t for t in self._local + densities if hasattr(t, "area_element_derivatives")]
-            traced = [t for t in self._local if t not in closed and t not in of_jac]
-            traced_densities = [f for f in densities if f not in closed and f not in of_jac]
-
-            def energy(d):
-                geo = mem.geometry_from_periodic(d)
-                inputs = EnergyInputs(geometry=geo, frozen_geometry=self.frozen_geometry)
-                return sum(t(inputs) for t in traced) + sum(f(geo) for f in traced_densities)
-
-            blocks = sum(t.hessian_blocks(full, basis.param_weights) for t in closed) if closed else 0.0
+            traced = [t for t in self._local if t not in bending and t not in of_jac]
+            traced_densities = [f for f in densities if f not in of_jac]
+            order, phi, index = self._element_points()
+            slope = curvature = None
             if of_jac:
                 jac = torch.linalg.vector_norm(torch.linalg.cross(full[1], full[2], dim=-1), dim=-1)
-                slope, curvature = (sum(parts) for parts in zip(*(t.area_element_derivatives(jac) for t in of_jac)))
-                blocks = blocks + area_element_blocks(full, basis.param_weights, slope, curvature)
+                slope, curvature = (sum(parts)[order]
+                                    for parts in zip(*(t.area_element_derivatives(jac) for t in of_jac)))
+            blocks = 0.0
+            if bending or of_jac:
+                blocks = surface_blocks(full[:, order], basis.param_weights[order],
+                                        sum(t.bending_modulus for t in bending), slope, curvature)
             if traced or traced_densities:
-                blocks = blocks + block_hessians(energy, derivs)
-            order, phi, index = self._element_points()
-            reduced.append(point_hessian(blocks[order], phi, index, directions, group=basis.points_per_triangle))
+                inverse = torch.argsort(order)
+
+                def energy(d):  # d in element order
+                    geo = mem.geometry_from_periodic(d[:, inverse])
+                    inputs = EnergyInputs(geometry=geo, frozen_geometry=self.frozen_geometry)
+                    return sum(t(inputs) for t in traced) + sum(f(geo) for f in traced_densities)
+
+                blocks = blocks + block_hessians(energy, derivs[:, order])
+            reduced.append(point_hessian(blocks, phi, index, directions, group=basis.points_per_triangle))
         if self._contact and self.contact is not None and self.contact.params.shape[0]:
             cb = self.contact.basis
             with torch.no_grad():

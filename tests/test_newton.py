@@ -160,3 +160,49 @@ def test_the_method_is_validated_by_the_scene():
     data.setdefault("solver", {})["method"] = "newtn"
     with pytest.raises(tm.SceneError, match="method"):
         tm.Scene.from_dict(data)
+
+
+def test_the_push_predictor_puts_the_surface_in_contact_with_a_moved_obstacle():
+    from torchmembrane.effects.push import touch_pushing_obstacles
+
+    data = tomllib.loads((ROOT / "experiments" / "scenes" / "minimal.toml").read_text())
+    data["membrane"].update(n1=9, n2=9, q=2)
+    ends = {}
+    for predict in (False, True):
+        run = tm.build(tm.Scene.from_dict(copy.deepcopy(data)))
+        problem = run.problem
+        problem.freeze()
+        d, normals = problem.contact_distances()
+        # move the obstacle 5 nm beyond the contact, against the normal: it would end 5 nm outside
+        target = problem.obstacles.points + (d[:, None] + 5.0) * normals  # d - (target - F) . n = -5
+        if predict:
+            assert touch_pushing_obstacles(problem, target) == 1
+        problem.obstacles.move_to(target)
+        problem.freeze()
+        ends[predict] = float(problem.contact_distances()[0][0])
+    assert ends[False] == pytest.approx(-5.0, abs=0.05)
+    assert abs(ends[True]) < 0.05
+
+
+def test_the_exact_hessian_in_free_control_points_covers_the_autograd_local_terms():
+    """The minimal scene in xyz unknowns: friction and mesh terms by autograd blocks, edges, volume, push."""
+    from torchmembrane.simulation.coordinates import ControlPointCoordinates
+
+    data = tomllib.loads((ROOT / "experiments" / "scenes" / "minimal.toml").read_text())
+    data["membrane"].update(n1=7, n2=7, q=2)
+    run = tm.build(tm.Scene.from_dict(data))
+    sim = tm.Simulation(run, t_end=0.1)
+    sim.step()
+    problem = run.problem
+    problem.start_solve()
+    problem.freeze()
+    coords = ControlPointCoordinates(problem.membrane)
+    mine = dense(problem.exact_hessian(coords.directions(), coords.reduction()))
+    x0 = problem.membrane.control_points.detach().clone()
+
+    def energy(flat):
+        return functional_call(problem, {"membrane.control_points": flat.reshape(x0.shape)}, ())[0]
+
+    reference = torch.autograd.functional.hessian(energy, x0.reshape(-1), vectorize=True)
+    assert {"tangential", "mesh", "edges", "volume", "push"} <= {e.name for e in problem.effects}
+    assert torch.allclose(mine, reference, rtol=0, atol=1e-9 * float(reference.abs().max()))

@@ -162,7 +162,8 @@ def test_the_method_is_validated_by_the_scene():
         tm.Scene.from_dict(data)
 
 
-def test_the_push_predictor_puts_the_surface_in_contact_with_a_moved_obstacle():
+@pytest.mark.parametrize("elastic", [False, True])
+def test_the_push_predictor_puts_the_surface_in_contact_with_a_moved_obstacle(elastic):
     from torchmembrane.effects.push import touch_pushing_obstacles
 
     data = tomllib.loads((ROOT / "experiments" / "scenes" / "minimal.toml").read_text())
@@ -171,17 +172,36 @@ def test_the_push_predictor_puts_the_surface_in_contact_with_a_moved_obstacle():
     for predict in (False, True):
         run = tm.build(tm.Scene.from_dict(copy.deepcopy(data)))
         problem = run.problem
+        problem.start_solve()  # the friction's reference shape, as after a solve
         problem.freeze()
         d, normals = problem.contact_distances()
         # move the obstacle 5 nm beyond the contact, against the normal: it would end 5 nm outside
         target = problem.obstacles.points + (d[:, None] + 5.0) * normals  # d - (target - F) . n = -5
         if predict:
-            assert touch_pushing_obstacles(problem, target) == 1
+            assert touch_pushing_obstacles(problem, target, elastic=elastic) == 1
         problem.obstacles.move_to(target)
         problem.freeze()
         ends[predict] = float(problem.contact_distances()[0][0])
     assert ends[False] == pytest.approx(-5.0, abs=0.05)
-    assert abs(ends[True]) < 0.05
+    assert abs(ends[True]) < 0.05  # the elastic move is first order in the normals' turn: 5 nm on a 50 nm cell
+
+
+def test_the_elastic_push_predictor_costs_less_bending_than_the_local_one():
+    from torchmembrane.effects.push import touch_pushing_obstacles
+
+    data = tomllib.loads((ROOT / "experiments" / "scenes" / "minimal.toml").read_text())
+    data["membrane"].update(n1=9, n2=9, q=2)
+    bending = {}
+    for elastic in (False, True):
+        run = tm.build(tm.Scene.from_dict(copy.deepcopy(data)))
+        problem = run.problem
+        problem.start_solve()  # the friction's reference shape, as after a solve
+        problem.freeze()
+        d, normals = problem.contact_distances()
+        touch_pushing_obstacles(problem, problem.obstacles.points + (d[:, None] + 5.0) * normals, elastic=elastic)
+        with torch.no_grad():
+            bending[elastic] = float(problem()[1]["bending"])
+    assert bending[True] < 0.5 * bending[False]
 
 
 def test_the_exact_hessian_in_free_control_points_covers_the_autograd_local_terms():
@@ -206,3 +226,57 @@ def test_the_exact_hessian_in_free_control_points_covers_the_autograd_local_term
     reference = torch.autograd.functional.hessian(energy, x0.reshape(-1), vectorize=True)
     assert {"tangential", "mesh", "edges", "volume", "push"} <= {e.name for e in problem.effects}
     assert torch.allclose(mine, reference, rtol=0, atol=1e-9 * float(reference.abs().max()))
+
+
+def test_closed_form_metric_blocks_equal_the_autograd_ones():
+    from torchmembrane.energies.regularization import MeshRegularity, symmetric_dirichlet_density
+    from torchmembrane.optim.closed_form import metric_blocks, metric_derivatives
+
+    reference = perturbed_membrane(6, 6, amplitude=3.0, seed=5)
+    mem = perturbed_membrane(6, 6, amplitude=8.0, seed=6)
+    with torch.no_grad():
+        term = MeshRegularity(2.0, reference())
+        derivs = mem.derivatives()
+    auto = block_hessians(lambda d: term(mem.geometry_from_periodic(d)), derivs)
+    full = full_derivatives(mem)
+    g0 = term.ref_metric
+
+    def density(e, f, g):
+        metric = torch.stack([torch.stack([e, f], -1), torch.stack([f, g], -1)], -2)
+        return symmetric_dirichlet_density(metric, g0)
+
+    first, second = metric_derivatives(density, full)
+    closed = metric_blocks(full, term.ref_weights, first, second)  # mu_mesh / 2 = 1
+    assert float(auto.abs().max()) > 1e-3
+    assert torch.allclose(closed, auto, rtol=0, atol=1e-12 * float(auto.abs().max()))
+
+
+@pytest.mark.parametrize("target", ["metric", "area"])
+def test_the_reparametrizer_exact_hessian_is_the_autograd_one(target):
+    from torchmembrane.energies.base import integrate
+    from torchmembrane.simulation.remesh import Reparametrizer, surface_offset
+
+    reference = perturbed_membrane(6, 6, amplitude=3.0, seed=7)
+    mem = perturbed_membrane(6, 6, amplitude=6.0, seed=8)
+    with torch.no_grad():
+        rep = Reparametrizer(reference(), target=target, hessian="exact")
+        old = mem()
+        log_mean = rep.log_area_ratio(old)
+    x0 = mem.control_points.detach().clone()
+    with torch.no_grad():  # move off the old shape, so that the shape term has e != 0
+        mem.control_points.add_(0.5 * torch.randn(x0.shape, generator=torch.Generator().manual_seed(1), dtype=x0.dtype))
+    w_shape = 3.0
+    gram = scipy.sparse.csc_matrix((x0.numel(), x0.numel()))
+
+    def objective(flat):
+        geo = functional_call(mem, {"control_points": flat.reshape(x0.shape)}, ())
+        shape = 0.5 * w_shape * integrate(surface_offset(geo.points, old) ** 2, old.weights)
+        return rep.regularity(geo, log_mean) + shape
+
+    x = mem.control_points.detach().clone()
+    reference_h = torch.autograd.functional.hessian(objective, x.reshape(-1), vectorize=True)
+    apply = rep.exact_preconditioner(mem, old, log_mean, w_shape, gram)
+    mine = torch.tensor(apply.matrix.toarray())
+    shift = float(mine.diagonal().mean() - reference_h.diagonal().mean())  # the definite shift tau I
+    assert torch.allclose(mine - shift * torch.eye(x.numel(), dtype=x.dtype), reference_h, rtol=0,
+                          atol=1e-9 * float(reference_h.abs().max()))

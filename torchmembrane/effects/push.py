@@ -5,7 +5,7 @@ import torch
 
 from pydantic import Field
 
-from ..config import Config, Flag, Positive
+from ..config import Config, Positive, choice
 from ..energies import Push
 from ..process import Event, Process, StepContext
 from .base import Effect, HessianShare, register_effect
@@ -17,20 +17,31 @@ class PushConfig(Config):
 
     mu_push: Positive = Field(description="an obstacle outside the cell (signed distance d < 0) costs mu_push d^2, "
                                           "pN/nm (Table 1: 1e3)")
-    predictor: Flag = Field(False, description="before the obstacles move, move the surface along its normal "
-                                               "ahead of every obstacle that would end up outside it (the next "
-                                               "solve starts in contact instead of with the penalty's full force)")
+    predictor: choice("off", "touch", "elastic") = Field("off", description=(
+        'before the obstacles move, move the surface along its normal ahead of every obstacle that would end '
+        'up outside it, so that the next solve starts in contact: "touch" moves the contact element alone '
+        '(least-norm), "elastic" the whole surface at least bending cost (one solve with the exact Hessian); '
+        '"off" leaves the push penalty to do it'))
 
 
 @torch.no_grad()
-def touch_pushing_obstacles(problem, new_points: torch.Tensor) -> int:
+def touch_pushing_obstacles(problem, new_points: torch.Tensor, elastic: bool = False) -> int:
     """Move the surface to touch every obstacle that its coming move would carry outside; how many moved.
 
     At the contact point s* (re-projected here) an obstacle moving from F to F' has the
-    distance d' = d - (F' - F) . n.  Where d' < 0 the surface point r(s*) moves by -d' n
-    (contacts.move_surface_at_contacts), so the solve starts at d' = 0 instead of with the
-    push penalty's force 2 mu_push |d'|, far from the equilibrium, where its exact Hessian is
-    indefinite.
+    distance d' = d - (F' - F) . n.  Where d' < 0 the surface must move out by delta = -d'
+    along n, so that the solve starts in contact instead of with the push penalty's force
+    2 mu_push |d'| (far from the equilibrium, where Newton's quadratic model is poor):
+
+    * ``elastic=False``: r(s*) moves by delta n, the contact element alone
+      (contacts.move_surface_at_contacts), a sharp bump;
+    * ``elastic=True``: the normal displacements w of all control points that move the
+      contacts by delta at least cost in the exact Hessian H at the current shape,
+
+          min 1/2 w^T H w  subject to  J w = delta,   w = H^-1 J^T (J H^-1 J^T)^-1 delta,
+
+      with J_kj = phi_j(s*_k) (nu_j . n_k), the first-order change of d_k: the linear
+      response of the membrane, one factorization and one solve per contact.
     """
     obstacles = problem.obstacles
     if obstacles is None or len(obstacles) == 0:
@@ -38,7 +49,22 @@ def touch_pushing_obstacles(problem, new_points: torch.Tensor) -> int:
     problem.freeze()
     d, normals = problem.contact_distances()
     ahead = d - ((new_points - obstacles.points) * normals).sum(-1)
-    return move_surface_at_contacts(problem, ahead < 0, -ahead.clamp(max=0.0)[:, None] * normals)
+    mask = ahead < 0
+    if not elastic or not bool(mask.any()):
+        return move_surface_at_contacts(problem, mask, -ahead.clamp(max=0.0)[:, None] * normals)
+    from ..simulation.coordinates import NormalCoordinates  # effects sit below simulation: no cycle at import
+
+    coords = NormalCoordinates(problem.membrane)
+    apply = problem.exact_hessian(coords.directions(), coords.reduction()).factorize(coords.w)
+    index, phi = problem.contact.index[mask], problem.contact.phi[0][mask]  # (K, 12)
+    nu = coords.normals.reshape(-1, 3)[index]  # (K, 12, 3)
+    jac = torch.zeros(index.shape[0], coords.w.numel(), dtype=phi.dtype, device=phi.device)
+    jac.scatter_add_(1, index, phi * (nu * normals[mask][:, None, :]).sum(-1))  # (K, C)
+    y = torch.stack([apply(row) for row in jac], dim=1)  # (C, K) H^-1 J^T
+    w = y @ torch.linalg.solve(jac @ y, -ahead[mask])
+    coords.w.copy_(w.view_as(coords.w))
+    coords.apply()
+    return int(mask.sum())
 
 
 class PushPredictor(Process):
@@ -48,9 +74,13 @@ class PushPredictor(Process):
     phase = "before"
     order = 25  # after the tether predictor, before the motion
 
+    def __init__(self, elastic: bool):
+        super().__init__()
+        self.elastic = elastic
+
     def step(self, ctx: StepContext) -> list[Event]:
         if ctx.targets is not None:
-            touch_pushing_obstacles(ctx.problem, ctx.targets)
+            touch_pushing_obstacles(ctx.problem, ctx.targets, elastic=self.elastic)
         return []
 
 
@@ -66,7 +96,9 @@ class PushEffect(Effect):
         return {"push": Push(self.config.mu_push)}
 
     def processes(self) -> list[Process]:
-        return [PushPredictor()] if self.config.predictor else []
+        if self.config.predictor == "off":
+            return []
+        return [PushPredictor(elastic=self.config.predictor == "elastic")]
 
     def hessian(self, problem) -> HessianShare:
         """Gauss-Newton blocks 2 mu_push (phi phi^T) kron (n n^T) at the contacts with d < 0."""

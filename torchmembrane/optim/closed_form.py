@@ -177,6 +177,37 @@ def area_element_blocks(derivs: torch.Tensor, weights: torch.Tensor, slope: torc
     return surface_blocks(derivs, weights, 0.0, slope, curvature)
 
 
+def metric_blocks(derivs: torch.Tensor, weights: torch.Tensor, first: torch.Tensor,
+                  second: torch.Tensor) -> torch.Tensor:
+    """(N, 18, 18) Hessians in D of h(E, F, G) w, a density of the first fundamental form.
+
+    With e = (E, F, G), h_i = dh/de_i (``first``, (N, 3)) and h_ij (``second``, (N, 3, 3)):
+
+        grad^2 (h w) = w [sum_ij h_ij ge_i ge_j^T + h_E H_E + h_F H_F + h_G H_G],
+
+    H_E = 2 I at (r_1, r_1), H_F = I at (r_1, r_2) and (r_2, r_1), H_G = 2 I at (r_2, r_2).
+    """
+    a, b = derivs[A], derivs[B]
+    blocks = _Blocks(derivs, 3)  # columns: gE, gF, gG
+    w = blocks.w
+    w[:, A, :, 0], w[:, A, :, 1], w[:, B, :, 1], w[:, B, :, 2] = 2 * a, b, a, 2 * b
+    blocks.c += weights[:, None, None] * second
+    blocks.identity(A, A, 2 * weights * first[:, 0])
+    blocks.identity(A, B, weights * first[:, 1])
+    blocks.identity(B, B, 2 * weights * first[:, 2])
+    return blocks.result()
+
+
+def metric_derivatives(h, derivs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """First (N, 3) and second (N, 3, 3) derivatives of a density h(E, F, G) (N,) at D, by autograd on (E, F, G)."""
+    a, b = derivs[A], derivs[B]
+    e = torch.stack([(a * a).sum(-1), (a * b).sum(-1), (b * b).sum(-1)], dim=-1).detach().requires_grad_(True)
+    with torch.enable_grad():
+        (first,) = torch.autograd.grad(h(e[:, 0], e[:, 1], e[:, 2]).sum(), e, create_graph=True)
+        second = torch.stack([torch.autograd.grad(first[:, k].sum(), e, retain_graph=k < 2)[0] for k in range(3)], 1)
+    return first.detach(), second.detach()
+
+
 def scalar_derivatives(g, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """g'(x) and g''(x) (each like x) of an elementwise function g, by autograd on the values."""
     x = x.detach().clone().requires_grad_(True)
@@ -188,4 +219,5 @@ def scalar_derivatives(g, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return first.detach(), second.detach()
 
 
-__all__ = ["area_element_blocks", "bending_blocks", "scalar_derivatives", "surface_blocks"]
+__all__ = ["area_element_blocks", "bending_blocks", "metric_blocks", "metric_derivatives", "scalar_derivatives",
+           "surface_blocks"]

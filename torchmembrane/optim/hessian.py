@@ -94,6 +94,22 @@ def point_hessian(blocks: torch.Tensor, phi: torch.Tensor, index: torch.Tensor, 
     return assemble(index, mats, m, directions.shape[0] * m)
 
 
+def element_points(basis):
+    """The quadrature points in (orientation, cell, point) order, so that the P points of one element are
+    consecutive: (order (N,), phi (6, N, 12), index (N, 12)) in the basis's device and dtype, kept on the basis."""
+    key = (basis.phi.device, basis.phi.dtype)
+    cache = basis.__dict__.get("_element_points")
+    if cache is None or cache[0] != key:
+        two, p, e = 2, basis.points_per_triangle, basis.num_cells
+        order = torch.arange(two * p * e, device=basis.phi.device).reshape(two, p, e).transpose(1, 2).reshape(-1)
+        phi = basis.phi.detach().reshape(two, 6, p, 12).permute(1, 0, 2, 3)[:, :, None]
+        phi = phi.expand(6, two, e, p, 12).reshape(6, -1, 12)
+        index = basis.index.permute(0, 2, 1)[:, :, None].expand(two, e, p, 12).reshape(-1, 12)
+        cache = (key, (order, phi, index))
+        basis.__dict__["_element_points"] = cache
+    return cache[1]
+
+
 def reduce_matrix(matrix: scipy.sparse.spmatrix, reduction: scipy.sparse.spmatrix | None) -> scipy.sparse.csc_matrix:
     """V^T M V for a matrix M (3C, 3C) in the control points and unknowns X = X_base + V u."""
     if reduction is None:
@@ -102,4 +118,4 @@ def reduce_matrix(matrix: scipy.sparse.spmatrix, reduction: scipy.sparse.spmatri
     return (reduction.T @ matrix @ reduction).tocsc()
 
 
-__all__ = ["assemble", "block_hessians", "point_hessian", "reduce_matrix", "reduced_blocks"]
+__all__ = ["assemble", "block_hessians", "element_points", "point_hessian", "reduce_matrix", "reduced_blocks"]

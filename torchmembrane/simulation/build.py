@@ -129,7 +129,8 @@ def build(scene: Scene, device: torch.device | str | None = None, points_per_cel
     processes: list[Process] = []
     if s.reparametrize:
         processes.append(Reparametrize(Reparametrizer(geometry, fidelity=s.reparametrize_fidelity,
-                                                      max_iter=s.reparametrize_iter, target=s.reparametrize_target)))
+                                                      max_iter=s.reparametrize_iter, target=s.reparametrize_target,
+                                                      hessian="exact" if s.method == "newton" else "projected")))
     motion = None
     if obstacles is not None:
         motion = PrescribedMotion(scene.obstacles)

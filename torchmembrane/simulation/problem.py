@@ -37,7 +37,7 @@ from ..geometry.surface import Geometry
 from ..membrane import Membrane
 from ..obstacles import Obstacles
 from ..optim.closed_form import surface_blocks
-from ..optim.hessian import block_hessians, point_hessian, reduce_matrix
+from ..optim.hessian import block_hessians, element_points, point_hessian, reduce_matrix
 from ..optim.preconditioner import HessianApproximation, local_hessian
 
 
@@ -238,20 +238,6 @@ class QuasistaticProblem(nn.Module):
         inputs = EnergyInputs(geometry=geo, distances=d, tethered=self.obstacles.tethered, obstacles=self.obstacles)
         return torch.stack([t(inputs) for t in self._contact]).sum()
 
-    def _element_points(self):
-        """The quadrature points in (orientation, cell, point) order, so that the P points of one
-        element are consecutive: (order (N,), phi (6, N, 12), index (N, 12)), cached per device and dtype."""
-        basis = self.membrane.basis
-        key = (basis.phi.device, basis.phi.dtype)
-        if getattr(self, "_element_cache", (None,))[0] != key:
-            two, p, e = 2, basis.points_per_triangle, basis.num_cells
-            order = torch.arange(two * p * e, device=basis.phi.device).reshape(two, p, e).transpose(1, 2).reshape(-1)
-            phi = basis.phi.detach().reshape(two, 6, p, 12).permute(1, 0, 2, 3)[:, :, None]
-            phi = phi.expand(6, two, e, p, 12).reshape(6, -1, 12)
-            index = basis.index.permute(0, 2, 1)[:, :, None].expand(two, e, p, 12).reshape(-1, 12)
-            self._element_cache = (key, (order, phi, index))
-        return self._element_cache[1]
-
     def exact_hessian(self, directions: torch.Tensor, reduction=None) -> HessianApproximation:
         """The Hessian of the energy in the unknowns, with the frozen state held (optim.hessian).
 
@@ -281,12 +267,12 @@ class QuasistaticProblem(nn.Module):
                 full = torch.stack(mem._with_affine(derivs, basis.params[:, 0]))  # D with r = (s1, 0, 0) + ...
             # closed-form blocks (optim.closed_form) for a term with a ``bending_modulus`` and for a
             # density g(J) w of the area element alone (``area_element_derivatives``: g', g''), in one
-            # pass; autograd blocks for the rest.  Computed in element order (see _element_points).
+            # pass; autograd blocks for the rest.  Computed in element order (optim.hessian.element_points).
             bending = [t for t in self._local if hasattr(t, "bending_modulus")]
             of_jac = [t for t in self._local + densities if hasattr(t, "area_element_derivatives")]
             traced = [t for t in self._local if t not in bending and t not in of_jac]
             traced_densities = [f for f in densities if f not in of_jac]
-            order, phi, index = self._element_points()
+            order, phi, index = element_points(basis)
             slope = curvature = None
             if of_jac:
                 jac = torch.linalg.vector_norm(torch.linalg.cross(full[1], full[2], dim=-1), dim=-1)

@@ -45,11 +45,13 @@ from torch import nn
 
 from ..energies.base import integrate
 from ..energies.boundary import edge_hold_penalty
-from ..energies.regularization import MeshRegularity, area_shear_density
+from ..energies.regularization import MeshRegularity, area_shear_density, symmetric_dirichlet_density
 from ..geometry.surface import Geometry
 from ..membrane import Membrane
 from ..optim import PreconditionedLBFGS
-from ..optim.preconditioner import isotropic_point_gram, local_hessian_preconditioner
+from ..optim.closed_form import metric_blocks, metric_derivatives
+from ..optim.hessian import element_points, point_hessian
+from ..optim.preconditioner import HessianApproximation, isotropic_point_gram, local_hessian_preconditioner
 
 
 TARGETS = ("metric", "area")  # what the re-parametrization keeps regular (see the module docstring)
@@ -89,10 +91,13 @@ class Reparametrizer(nn.Module):
         target: "metric" (the symmetric Dirichlet density towards g0) or "area"
             (:func:`area_shear_density`: even area, little shear).
         shear: the weight of the conformal distortion for ``target="area"`` (> 0).
+        hessian: the L-BFGS preconditioner: "projected" (autograd blocks projected onto the
+            PSD cone, as the "lbfgs" solver's) or "exact" (closed-form blocks, shifted until
+            definite: :meth:`exact_preconditioner`, with the "newton" solver).
     """
 
     def __init__(self, reference: Geometry, fidelity: float = 1e4, max_iter: int = 10, points_per_cell: int = 4,
-                 target: str = "metric", shear: float = 1e-2):
+                 target: str = "metric", shear: float = 1e-2, hessian: str = "projected"):
         super().__init__()
         if not (fidelity > 0 and np.isfinite(fidelity)):
             raise ValueError(f"fidelity must be a positive finite number, got {fidelity!r}")
@@ -102,6 +107,9 @@ class Reparametrizer(nn.Module):
             raise ValueError(f"target must be one of {TARGETS}, got {target!r}")
         if not (shear > 0 and np.isfinite(shear)):
             raise ValueError(f"shear must be a positive finite number, got {shear!r}")
+        if hessian not in ("projected", "exact"):
+            raise ValueError(f"hessian must be 'projected' or 'exact', got {hessian!r}")
+        self.hessian = hessian
         self.fidelity = float(fidelity)
         self.max_iter = max_iter
         self.points_per_cell = points_per_cell
@@ -126,6 +134,45 @@ class Reparametrizer(nn.Module):
             log_mean = self.log_area_ratio(geometry)
         density = area_shear_density(geometry.metric, self.mesh.ref_metric, log_mean, self.shear)
         return integrate(density, self.mesh.ref_weights)
+
+    def metric_density(self, log_mean: float):
+        """h(E, F, G) (N,): the regularity density as a function of the first fundamental form."""
+        g0 = self.mesh.ref_metric
+
+        def density(e, f, g):
+            metric = torch.stack([torch.stack([e, f], -1), torch.stack([f, g], -1)], -2)
+            if self.target == "metric":
+                return symmetric_dirichlet_density(metric, g0)
+            return area_shear_density(metric, g0, log_mean, self.shear)
+
+        return density
+
+    @torch.no_grad()
+    def exact_preconditioner(self, membrane: Membrane, old: Geometry, log_mean: float, w_shape: float, gram):
+        """``apply(v) = H^-1 v`` with H the exact Hessian of R in the control points (shifted until definite).
+
+        The regularity is a density of the first fundamental form (optim.closed_form.metric_blocks);
+        the shape term W/2 e^2 d sigma_old depends on r alone, with
+        grad e = n_old - M d and grad^2 e = -M, M = T a^-1 b a^-1 T^T (T = (r_1, r_2) of the old
+        surface), so its block is W w_old (grad e grad e^T - e M); the boundary term is ``gram``.
+        """
+        basis = membrane.basis
+        full = torch.stack(membrane._with_affine(membrane.derivatives(), basis.params[:, 0]))
+        first, second = metric_derivatives(self.metric_density(log_mean), full)
+        tangents = torch.stack([old.r1, old.r2], dim=-1)  # (N, 3, 2)
+        inv = torch.linalg.inv(old.metric)
+        m = tangents @ inv @ old.second_form @ inv @ tangents.transpose(1, 2)  # (N, 3, 3)
+        d = full[0] - old.points
+        e = (d * old.normals).sum(-1) - 0.5 * (d[:, None, :] @ m @ d[:, :, None])[:, 0, 0]
+        grad_e = old.normals - (m @ d[:, :, None])[..., 0]
+        shape = w_shape * old.weights[:, None, None] * (grad_e[:, :, None] * grad_e[:, None, :] - e[:, None, None] * m)
+        order, phi, index = element_points(basis)
+        blocks = metric_blocks(full[:, order], self.mesh.ref_weights[order], first[order], second[order])
+        blocks[:, :3, :3] += shape[order]
+        x = membrane.control_points
+        eye = torch.eye(3, dtype=x.dtype, device=x.device).expand(x.shape[0] * x.shape[1], 3, 3)
+        mat = point_hessian(blocks, phi, index, eye, group=basis.points_per_triangle) + gram
+        return HessianApproximation(mat.tocsc(), None, definite=False).factorize(x)
 
     def step(self, membrane: Membrane) -> ReparametrizeResult:
         """Move ``membrane``'s control points in place (see the module docstring)."""
@@ -161,7 +208,11 @@ class Reparametrizer(nn.Module):
         weights = w_line * old_line.weights.cpu().double().numpy()
         gram = isotropic_point_gram(grid, params, weights)
         optimizer = PreconditionedLBFGS([membrane.control_points], max_iter=self.max_iter, grad_tol=1e-6)
-        optimizer.set_preconditioner(local_hessian_preconditioner(membrane, local_energy, extra=[gram]))
+        if self.hessian == "exact":  # built anew each call: one kept for 5 calls let the regularity grow
+            apply = self.exact_preconditioner(membrane, old, log_mean, w_shape, gram)  # 25 % faster per step
+        else:
+            apply = local_hessian_preconditioner(membrane, local_energy, extra=[gram])
+        optimizer.set_preconditioner(apply)
         optimizer.step(closure)
         result = optimizer.last_result
         with torch.no_grad():

@@ -30,7 +30,6 @@ from .coordinates import ControlPointCoordinates, NormalCoordinates
 from .problem import QuasistaticProblem
 from .sections import SolverConfig
 
-REUSE_FACTOR = 0.0  # Newton: the Hessian is reused while |g| falls at least this much per step (0: never)
 
 COORDINATES = {"normal": NormalCoordinates, "control_points": ControlPointCoordinates}
 
@@ -141,7 +140,7 @@ def solve(problem: QuasistaticProblem, optimizer, config: SolverConfig, coordina
         return coords.closure(problem.closure)
 
     preconditioned = hasattr(optimizer, "set_preconditioner")
-    hessian, inner, moved, last_grad = None, None, math.inf, math.inf
+    hessian, inner, moved = None, None, math.inf
     for outer in range(config.max_outer + 1):
         moved = problem.freeze()
         coords.rebase()
@@ -159,12 +158,10 @@ def solve(problem: QuasistaticProblem, optimizer, config: SolverConfig, coordina
         if outer == config.max_outer:
             break
         if config.method == "newton":
-            # the Hessian of the last build is kept while each step cuts |g| by 4 or more (a chord step
-            # then costs one solve with the old factors), else rebuilt
-            if hessian is None or not inner.converged or grad > REUSE_FACTOR * last_grad:
-                hessian = problem.exact_hessian(coords.directions(), coords.reduction()).factorize(params)
-            last_grad = grad
-            step = inner = _newton_step(hessian, coords, closure, float(total))
+            # a new Hessian every step: keeping one while |g| fell (a chord step) took more steps than it
+            # saved, on the section 4 scene (docs/model.md)
+            hessian = problem.exact_hessian(coords.directions(), coords.reduction()).factorize(params)
+            step = _newton_step(hessian, coords, closure, float(total))
             out.outer_iterations += 1
             out.iterations += step.iterations
             out.evaluations += step.evaluations

@@ -18,20 +18,46 @@ class PushConfig(Config):
     mu_push: Positive = Field(description="an obstacle outside the cell (signed distance d < 0) costs mu_push d^2, "
                                           "pN/nm (Table 1: 1e3)")
     predictor: choice("off", "touch", "elastic") = Field("off", description=(
-        'before the obstacles move, move the surface along its normal ahead of every obstacle that would end '
-        'up outside it, so that the next solve starts in contact: "touch" moves the contact element alone '
-        '(least-norm), "elastic" the whole surface at least bending cost (one solve with the exact Hessian); '
-        '"off" leaves the push penalty to do it'))
+        'before the obstacles move, move the surface along its normal with every obstacle that pushes it or '
+        'holds an engaged tether, and to touch every other one that would end up outside it, so that the '
+        'next solve starts in contact: "touch" moves the contact element alone (least-norm), "elastic" the '
+        'whole surface at least bending cost (one solve with the exact Hessian; use it with the tether '
+        'predictor off); "off" leaves the penalties to do it'))
+
+
+@torch.no_grad()
+def contact_moves(problem, new_points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Which contacts the surface should follow as the obstacles move to ``new_points``, and how far.
+
+    At the contact point s* (re-projected here) an obstacle moving by Delta changes its distance
+    d by -Delta . n, to d' = d - Delta . n.  The surface moves along n by delta, so that
+
+    * an obstacle that pushes (d < 0) or holds an engaged tether (tethered, 0 < d < d_c, when
+      the scene has a tether term) keeps its distance: delta = Delta . n;
+    * any other obstacle that would end outside (d' < 0) just touches: delta = -d';
+    * the rest are left alone.
+
+    Returns the mask (M,) of the contacts that move and delta (M,) in nm.
+    """
+    obstacles = problem.obstacles
+    problem.freeze()
+    d, normals = problem.contact_distances()
+    along = ((new_points - obstacles.points) * normals).sum(-1)
+    keep = d < 0
+    tether = problem.energy.terms["tether"] if "tether" in problem.energy.terms else None
+    if tether is not None:
+        keep |= obstacles.tethered & (d > 0) & (d < tether.breaking_distances(d, obstacles.f_max))
+    touch = ~keep & (d - along < 0)
+    delta = torch.where(keep, along, torch.where(touch, along - d, torch.zeros_like(d)))
+    return (keep | touch) & (delta != 0), delta
 
 
 @torch.no_grad()
 def touch_pushing_obstacles(problem, new_points: torch.Tensor, elastic: bool = False) -> int:
-    """Move the surface to touch every obstacle that its coming move would carry outside; how many moved.
+    """Move the surface with the obstacles it is in contact with or would let through; how many moved.
 
-    At the contact point s* (re-projected here) an obstacle moving from F to F' has the
-    distance d' = d - (F' - F) . n.  Where d' < 0 the surface must move out by delta = -d'
-    along n, so that the solve starts in contact instead of with the push penalty's force
-    2 mu_push |d'| (far from the equilibrium, where Newton's quadratic model is poor):
+    The targets are :func:`contact_moves`: the solve then starts in contact instead of with the push
+    penalty's force 2 mu_push |d'|, far from the equilibrium, where Newton's quadratic model is poor.
 
     * ``elastic=False``: r(s*) moves by delta n, the contact element alone
       (contacts.move_surface_at_contacts), a sharp bump;
@@ -46,12 +72,12 @@ def touch_pushing_obstacles(problem, new_points: torch.Tensor, elastic: bool = F
     obstacles = problem.obstacles
     if obstacles is None or len(obstacles) == 0:
         return 0
-    problem.freeze()
-    d, normals = problem.contact_distances()
-    ahead = d - ((new_points - obstacles.points) * normals).sum(-1)
-    mask = ahead < 0
-    if not elastic or not bool(mask.any()):
-        return move_surface_at_contacts(problem, mask, -ahead.clamp(max=0.0)[:, None] * normals)
+    mask, delta = contact_moves(problem, new_points)
+    if not bool(mask.any()):
+        return 0
+    _, normals = problem.contact_distances()
+    if not elastic:
+        return move_surface_at_contacts(problem, mask, delta[:, None] * normals)
     from ..simulation.coordinates import NormalCoordinates  # effects sit below simulation: no cycle at import
 
     coords = NormalCoordinates(problem.membrane)
@@ -61,7 +87,7 @@ def touch_pushing_obstacles(problem, new_points: torch.Tensor, elastic: bool = F
     jac = torch.zeros(index.shape[0], coords.w.numel(), dtype=phi.dtype, device=phi.device)
     jac.scatter_add_(1, index, phi * (nu * normals[mask][:, None, :]).sum(-1))  # (K, C)
     y = torch.stack([apply(row) for row in jac], dim=1)  # (C, K) H^-1 J^T
-    w = y @ torch.linalg.solve(jac @ y, -ahead[mask])
+    w = y @ torch.linalg.solve(jac @ y, delta[mask])
     coords.w.copy_(w.view_as(coords.w))
     coords.apply()
     return int(mask.sum())

@@ -60,19 +60,62 @@ def reduced_blocks(phi: torch.Tensor, index: torch.Tensor, blocks: torch.Tensor,
     return psi.transpose(1, 2) @ blocks @ psi
 
 
-def assemble(index: torch.Tensor, matrices: torch.Tensor, m: int, n: int) -> scipy.sparse.csc_matrix:
+_PATTERNS: dict = {}  # (index tensor, m, n) -> the CSC pattern of assemble, for index tensors that are kept
+
+
+def _pattern(index: torch.Tensor, m: int, n: int):
+    """(indptr, indices, slot) of the CSC matrix assemble builds: entry e of the flattened matrices adds to
+    data[slot[e]].  Kept for the last few index tensors (element_points keeps its own)."""
+    for key, value in _PATTERNS.items():
+        if key[0] is index and key[1:] == (m, n):
+            return value
+    dof = (index[..., None] * m + torch.arange(m, device=index.device)).reshape(index.shape[0], -1).cpu().numpy()
+    rows = np.broadcast_to(dof[:, :, None], (dof.shape[0], dof.shape[1], dof.shape[1])).reshape(-1)
+    cols = np.broadcast_to(dof[:, None, :], (dof.shape[0], dof.shape[1], dof.shape[1])).reshape(-1)
+    keys, slot = np.unique(cols.astype(np.int64) * n + rows, return_inverse=True)  # column-major: CSC order
+    indptr = np.searchsorted(keys // n, np.arange(n + 1))
+    value = (indptr, (keys % n).astype(np.int32), slot.reshape(-1))
+    if len(_PATTERNS) >= 4:
+        _PATTERNS.pop(next(iter(_PATTERNS)))
+    _PATTERNS[(index, m, n)] = value
+    return value
+
+
+def assemble(index: torch.Tensor, matrices: torch.Tensor, m: int, n: int, keep: bool = False) -> scipy.sparse.csc_matrix:
     """sum_i of the (12 m, 12 m) matrices scattered to the unknowns of their control points, (n, n).
 
     Args:
         index: (M, 12) control points of each matrix; unknown a of control point j is j m + a.
         matrices: (M, 12 m, 12 m).
+        keep: ``index`` is kept and used again (element_points): its sparsity pattern is kept too,
+            and the assembly is one weighted count into it instead of a sort.
     """
+    values = matrices.reshape(-1).detach().cpu().double().numpy()
+    if keep:
+        indptr, indices, slot = _pattern(index, m, n)
+        data = np.bincount(slot, weights=values, minlength=indices.shape[0])
+        return scipy.sparse.csc_matrix((data, indices, indptr), shape=(n, n))
     dof = (index[..., None] * m + torch.arange(m, device=index.device)).reshape(index.shape[0], -1)  # (M, 12 m)
     rows = dof[:, :, None].expand(matrices.shape)
     cols = dof[:, None, :].expand(matrices.shape)
     return scipy.sparse.coo_matrix(
-        (matrices.reshape(-1).detach().cpu().double().numpy(),
-         (rows.reshape(-1).cpu().numpy(), cols.reshape(-1).cpu().numpy())), shape=(n, n)).tocsc()
+        (values, (rows.reshape(-1).cpu().numpy(), cols.reshape(-1).cpu().numpy())), shape=(n, n)).tocsc()
+
+
+def identity_element_matrices(blocks: torch.Tensor, phi: torch.Tensor, points_per_triangle: int) -> torch.Tensor:
+    """(2E, 36, 36) sum over each element's points of Phi^T H Phi for free control points (Phi = phi kron I).
+
+    ``blocks`` (N, 18, 18) and ``phi`` (6, N, 12) in element order (:func:`element_points`).  The
+    basis at the p-th point of every element of one orientation is the same, so the two contractions
+    run as large products: T = sum_d phi_d H, then sum_(p, f) T phi_f.  The same as
+    ``reduced_blocks`` with identity directions, summed per element, in about half the time.
+    """
+    p = points_per_triangle
+    e = blocks.shape[0] // (2 * p)
+    h = blocks.reshape(2, e, p, 6, 3, 6, 3)
+    f = phi.reshape(6, 2, e, p, 12)[:, :, 0].permute(1, 2, 0, 3)  # (2, P, 6, 12)
+    t = torch.einsum("opdk,oepdafb->oepkafb", f, h)
+    return torch.einsum("oepkafb,opfl->oekalb", t, f).reshape(2 * e, 36, 36)
 
 
 def point_hessian(blocks: torch.Tensor, phi: torch.Tensor, index: torch.Tensor, directions: torch.Tensor,
@@ -89,9 +132,19 @@ def point_hessian(blocks: torch.Tensor, phi: torch.Tensor, index: torch.Tensor, 
     mats = reduced_blocks(phi, index, blocks, directions)
     if group > 1:
         mats = mats.reshape(-1, group, *mats.shape[1:]).sum(1)
-        index = index[::group]
     m = directions.shape[1]
-    return assemble(index, mats, m, directions.shape[0] * m)
+    return assemble(element_index(index, group), mats, m, directions.shape[0] * m, keep=group > 1)
+
+
+def element_index(index: torch.Tensor, group: int) -> torch.Tensor:
+    """index[::group], kept with ``index`` (so that assemble finds its pattern again)."""
+    if group == 1:
+        return index
+    cache = getattr(index, "_element_index", None)
+    if cache is None or cache[0] != group:
+        cache = (group, index[::group])
+        index._element_index = cache
+    return cache[1]
 
 
 def element_points(basis):
@@ -118,4 +171,5 @@ def reduce_matrix(matrix: scipy.sparse.spmatrix, reduction: scipy.sparse.spmatri
     return (reduction.T @ matrix @ reduction).tocsc()
 
 
-__all__ = ["assemble", "block_hessians", "element_points", "point_hessian", "reduce_matrix", "reduced_blocks"]
+__all__ = ["assemble", "block_hessians", "element_index", "element_points", "identity_element_matrices",
+           "point_hessian", "reduce_matrix", "reduced_blocks"]

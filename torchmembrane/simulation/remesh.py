@@ -50,7 +50,7 @@ from ..geometry.surface import Geometry
 from ..membrane import Membrane
 from ..optim import PreconditionedLBFGS
 from ..optim.closed_form import metric_blocks, metric_derivatives
-from ..optim.hessian import element_points, point_hessian
+from ..optim.hessian import assemble, element_index, element_points, identity_element_matrices
 from ..optim.preconditioner import HessianApproximation, isotropic_point_gram, local_hessian_preconditioner
 
 
@@ -170,8 +170,9 @@ class Reparametrizer(nn.Module):
         blocks = metric_blocks(full[:, order], self.mesh.ref_weights[order], first[order], second[order])
         blocks[:, :3, :3] += shape[order]
         x = membrane.control_points
-        eye = torch.eye(3, dtype=x.dtype, device=x.device).expand(x.shape[0] * x.shape[1], 3, 3)
-        mat = point_hessian(blocks, phi, index, eye, group=basis.points_per_triangle) + gram
+        p = basis.points_per_triangle
+        mats = identity_element_matrices(blocks, phi, p)
+        mat = assemble(element_index(index, p), mats, 3, 3 * x.shape[0] * x.shape[1], keep=True) + gram
         return HessianApproximation(mat.tocsc(), None, definite=False).factorize(x)
 
     def step(self, membrane: Membrane) -> ReparametrizeResult:

@@ -5,8 +5,9 @@
 Two tables from one run:
 
 1. the section 4 scene (tethered_obstacles.toml) from its relaxation to ``--t-end``, once
-   with ``solver.method = "lbfgs"`` (the shipped default) and once with ``"newton"``, one
-   after the other in this process: wall time per step, energy evaluations per step, and
+   as it shipped before issue 16 (``"lbfgs"``: the preconditioned L-BFGS, the tether predictor)
+   and once as shipped now (``"newton"``: the exact Hessian, the elastic push predictor), one
+   after the other in this process (benchmarks/_scenes.py): wall time per step, energy evaluations per step, and
    where the time goes (energy + gradient evaluations, Hessian or preconditioner builds,
    sparse factorizations, the re-parametrization before each step, the distance search,
    the rest);
@@ -34,7 +35,6 @@ def main(argv=None) -> None:
 
     import time
     from collections import defaultdict
-    from pathlib import Path
 
     import torch
 
@@ -72,14 +72,18 @@ def main(argv=None) -> None:
     timed(preconditioner.HessianApproximation, "factorize", "factorization")
     timed(remesh.Reparametrizer, "step", "re-parametrization")
     timed(P, "contacts", "distances")
+    from torchmembrane.effects import push
 
-    scene_path = Path(__file__).resolve().parents[1] / "experiments" / "scenes" / "tethered_obstacles.toml"
-    base = load_scene(scene_path).to_dict()
+    timed(push.PushPredictor, "step", "predictor")
+
+    from _scenes import SCENE, configured
+
+    base = load_scene(SCENE).to_dict()
     if args.quick:
         base["membrane"].update(n1=9, n2=13)
     t_end = 0.1 if args.quick else args.t_end
 
-    parts = ["evaluations", "Hessian", "factorization", "re-parametrization", "distances"]
+    parts = ["evaluations", "Hessian", "factorization", "re-parametrization", "predictor", "distances"]
     print(f"Section 4 scene, {base['membrane']['n1']} x {base['membrane']['n2']}, relaxation and steps to "
           f"t = {t_end:g} s; per step (s), the relaxation included as one step:\n")
     print("| method | steps | wall / step (s) | / lbfgs | evaluations / step | outer iterations / step | "
@@ -87,8 +91,8 @@ def main(argv=None) -> None:
     print("|---" * (9 + len(parts)) + "|")
     reference = None
     for method in ("lbfgs", "newton"):
-        run = build(Scene.from_dict(base))
-        sim = Simulation(run, t_end=t_end, settings=run.settings.model_copy(update={"method": method}))
+        run = build(Scene.from_dict(configured(base, method)))
+        sim = Simulation(run, t_end=t_end)
         clock.clear()
         start = time.perf_counter()
         records = list(sim)
@@ -110,7 +114,7 @@ def main(argv=None) -> None:
     for n1, n2 in grids:
         data = {**base, "membrane": {**base["membrane"], "n1": n1, "n2": n2}}
         run = build(Scene.from_dict(data))
-        sim = Simulation(run, t_end=0.1, settings=run.settings.model_copy(update={"method": "newton"}))
+        sim = Simulation(run, t_end=0.1)
         sim.step()
         clock.clear()
         start = time.perf_counter()

@@ -1,13 +1,19 @@
-"""The whole section 4 scene, and the solver's time per quasistatic step against resolution.
+"""The whole section 4 scene, and the time per quasistatic step against resolution, for both solvers.
 
     python benchmarks/bench_scene.py [--threads 1] [--quick]
 
-Two tables from one run:
+Two tables from one run, each with the shipped solver beside the one before it:
+
+* "newton" (shipped since issue 16): the scene as shipped, Newton with the exact sparse Hessian
+  and the elastic push predictor;
+* "lbfgs": the same scene with ``solver.method = "lbfgs"``, the push predictor off and the
+  tether predictor on, as it shipped before (the preconditioned L-BFGS, the re-parametrizer
+  with its projected preconditioner).
 
 1. time per quasistatic step against resolution: the scene on grids n1 x n2 (the shipped
    17 x 25 and coarser/finer ones with the same aspect), relaxed at t = 0 and then three
    steps of 0.1 s (the bulge growing); wall time of the relaxation and the mean per step,
-   L-BFGS iterations per step, energy evaluations per step, the number of unknowns;
+   iterations (Newton steps, or L-BFGS iterations) per step, energy evaluations per step, the number of unknowns;
 2. the whole scene (experiments/scenes/tethered_obstacles.toml, 0 to 3 s): wall time,
    steps, iterations, the rupture time.
 
@@ -30,7 +36,6 @@ def main(argv=None) -> None:
         os.environ[var] = str(args.threads)
 
     import time
-    from pathlib import Path
 
     import torch
 
@@ -39,15 +44,17 @@ def main(argv=None) -> None:
     from torchmembrane.simulation.scene import Scene, load_scene
 
     torch.set_num_threads(args.threads)
-    scene_path = Path(__file__).resolve().parents[1] / "experiments" / "scenes" / "tethered_obstacles.toml"
-    base = load_scene(scene_path).to_dict()
-    grids = [(9, 13), (13, 19)] if args.quick else [(9, 13), (13, 19), (17, 25), (25, 37)]
+    from _scenes import SCENE, configured
+
+    base = load_scene(SCENE).to_dict()
+    grids = [(9, 13), (13, 19)] if args.quick else [(9, 13), (13, 19), (17, 25), (25, 37), (33, 49)]
     steps = 1 if args.quick else 3
 
-    print("| n1 x n2 | unknowns | relaxation (s) | per step (s) | L-BFGS iterations / step | evaluations / step |")
-    print("|---|---|---|---|---|---|")
-    for n1, n2 in grids:
-        data = {**base, "membrane": {**base["membrane"], "n1": n1, "n2": n2}}
+    methods = ("newton", "lbfgs")
+    print("| n1 x n2 | unknowns | method | relaxation (s) | per step (s) | iterations / step | evaluations / step |")
+    print("|---|---|---|---|---|---|---|")
+    for (n1, n2), method in ((grid, method) for grid in grids for method in methods):
+        data = configured({**base, "membrane": {**base["membrane"], "n1": n1, "n2": n2}}, method)
         run = build(Scene.from_dict(data))
         records, times = [], []
         start = time.perf_counter()
@@ -57,7 +64,7 @@ def main(argv=None) -> None:
             start = time.perf_counter()
         later = records[1:]
         print(f"| {n1} x {n2} | {run.membrane.control_points.shape[0] * run.membrane.control_points.shape[1]} "
-              f"| {times[0]:.2f} | {sum(times[1:]) / len(later):.2f} "
+              f"| {method} | {times[0]:.2f} | {sum(times[1:]) / len(later):.2f} "
               f"| {sum(r.iterations for r in later) / len(later):.0f} | {sum(r.evaluations for r in later) / len(later):.0f} |")
         sys.stdout.flush()
 
@@ -65,18 +72,24 @@ def main(argv=None) -> None:
     data = {**base, "time": {**base["time"], "t_end": t_end}}
     if args.quick:
         data["membrane"] = {**base["membrane"], "n1": 9, "n2": 13}
-    run = build(Scene.from_dict(data))
-    start = time.perf_counter()
-    records = list(simulate(run))  # the scene's t_end, dt, event refinement and solver config
-    wall = time.perf_counter() - start
-    ruptures = [(r.time, e["obstacle"]) for r in records for e in r.events if e["kind"] == "rupture"]
     print()
-    print("| scene | grid | simulated (s) | steps | wall (s) | L-BFGS iterations | unconverged steps | ruptures (t, obstacle) |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| scene | grid | method | simulated (s) | steps | wall (s) | / newton | iterations | evaluations / step "
+          "| unconverged steps | ruptures (t, obstacle) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     m = data["membrane"]
-    print(f"| tethered_obstacles | {m['n1']} x {m['n2']}, {m['rule']} q={m['q']} | {t_end:g} | {len(records)} | {wall:.1f} "
-          f"| {sum(r.iterations for r in records)} | {sum(not r.converged for r in records)} "
-          f"| {', '.join(f'({t:.3f} s, {i})' for t, i in ruptures) or 'none'} |")
+    reference = None
+    for method in methods:
+        run = build(Scene.from_dict(configured(data, method)))
+        start = time.perf_counter()
+        records = list(simulate(run))  # the scene's t_end, dt, event refinement and solver config
+        wall = time.perf_counter() - start
+        reference = reference or wall
+        ruptures = [(r.time, e["obstacle"]) for r in records for e in r.events if e["kind"] == "rupture"]
+        print(f"| tethered_obstacles | {m['n1']} x {m['n2']}, {m['rule']} q={m['q']} | {method} | {t_end:g} "
+              f"| {len(records)} | {wall:.1f} | {wall / reference:.2f} | {sum(r.iterations for r in records)} "
+              f"| {sum(r.evaluations for r in records) / len(records):.1f} | {sum(not r.converged for r in records)} "
+              f"| {', '.join(f'({t:.3f} s, {i})' for t, i in ruptures) or 'none'} |")
+        sys.stdout.flush()
 
 
 if __name__ == "__main__":

@@ -23,10 +23,13 @@ again before every method):
 
   * ours:  PreconditionedLBFGS(history 10) with the sparse projected-Hessian preconditioner;
     its wall time includes building and factorizing the preconditioner;
+  * newton: Newton steps with the exact sparse Hessian (QuasistaticProblem.exact_hessian, the
+    solver's Levenberg shift), one build per step, on the same frozen problem; its wall time
+    includes the builds (reported as its "preconditioner" time);
   * torch: torch.optim.LBFGS(history_size 10, line_search_fn="strong_wolfe", lr 1);
   * scipy: scipy.optimize.minimize(method="L-BFGS-B", maxcor 10, ftol 0) on float64 numpy copies.
 
-All three get max_iter = 1000 (``--max-iter``).  Energy evaluations are counted in each
+All four get max_iter = 1000 (``--max-iter``).  Energy evaluations are counted in each
 closure (one evaluation = energy + gradient).  The final energy and gradient are
 re-evaluated at each method's returned point (outside the timing), so the columns
 compare like with like.  Only one inner minimization of the step is measured (the time
@@ -50,9 +53,10 @@ SCENE = ROOT / "experiments" / "scenes" / "tethered_obstacles.toml"
 DT = 0.1
 STARTS_FULL = (0.0, 0.5, 1.4)  # the measured steps end at t = 0.1, 0.6, 1.5 s
 STARTS_QUICK = (0.0,)
-METHODS = ("ours", "torch", "scipy")
+METHODS = ("ours", "newton", "torch", "scipy")
 METHOD_NAMES = {
     "ours": "ours (preconditioned L-BFGS)",
+    "newton": "ours (Newton, exact Hessian)",
     "torch": "torch.optim.LBFGS (strong Wolfe)",
     "scipy": "scipy L-BFGS-B",
 }
@@ -109,7 +113,7 @@ def main(argv=None) -> int:
     from torchmembrane.simulation.coordinates import NormalCoordinates
     from torchmembrane.simulation.loop import Simulation
     from torchmembrane.simulation.scene import Scene, load_scene
-    from torchmembrane.simulation.solver import force_scale
+    from torchmembrane.simulation.solver import NEWTON_SHIFT, _newton_step, force_scale
 
     torch.set_num_threads(args.threads)
 
@@ -204,7 +208,29 @@ def main(argv=None) -> int:
             w.copy_(torch.from_numpy(np.asarray(res.x, dtype=np.float64)).view_as(w))
         return dict(wall=wall, iterations=int(res.nit), evaluations=count[0], stop=str(res.message))
 
-    runners = {"ours": method_ours, "torch": method_torch, "scipy": method_scipy}
+    def method_newton(coords, tol):
+        """Newton steps with the exact Hessian on the frozen problem (no re-freeze), to |g| <= tol."""
+        w = coords.parameter
+        start = time.perf_counter()
+        closure = lambda: coords.closure(problem.closure)  # noqa: E731
+        energy = float(closure()[0])
+        iterations, evaluations, hessian, stop = 0, 1, 0.0, f"iteration budget of {args.max_iter} reached"
+        while iterations < args.max_iter:
+            if float(w.grad.abs().max()) <= tol:
+                stop = f"gradient below {tol:.3g}"
+                break
+            built = time.perf_counter()
+            apply = problem.exact_hessian(coords.directions(), coords.reduction()).factorize(w, shift=NEWTON_SHIFT)
+            hessian += time.perf_counter() - built
+            step = _newton_step(apply, coords, closure, energy)
+            iterations, evaluations, energy = iterations + 1, evaluations + step.evaluations, step.energy
+            if not step.converged:
+                stop = "line search failed"
+                break
+        return dict(wall=time.perf_counter() - start, precond=hessian, iterations=iterations,
+                    evaluations=evaluations, stop=stop)
+
+    runners = {"ours": method_ours, "newton": method_newton, "torch": method_torch, "scipy": method_scipy}
 
     # ---------------------------------------------------------------- measure
     results = []  # (t_end, tol, {method: row})

@@ -71,9 +71,9 @@ def test_float32_reaches_the_same_events(float64_run, tmp_path, experiment):
 
     float32 rounds positions of ~600 nm to ~4e-5 nm, which the push penalty (2 mu_push =
     2e3 pN/nm) turns into ~0.1 pN of gradient noise, so the solves run to 1e-1 of the force
-    scale (0.25 pN) instead of 1e-3.  The central tether's force grows by ~0.6 pN per 0.1 s
-    before it breaks at 2.5 pN, so a 0.25 pN error moves the rupture by up to ~0.15 s
-    (measured: 2.525 s against 2.565 s; 2.425 s before the inner solve stopped at half the tolerance).
+    scale (0.21 pN) instead of 1e-3.  The central tether's force grows by ~0.3 pN per 0.1 s
+    before it breaks at 2.1 pN, so a 0.21 pN error moves the rupture by up to ~0.07 s (measured with
+    Newton: 2.58 s against 2.58 s; with L-BFGS before issue 16, 2.525 s against 2.565 s).
     """
     out64, summary64 = float64_run
     summary32 = experiment.main(["--out", str(tmp_path / "f32"), "--dtype", "float32", "--t-end", "2.8",

@@ -145,7 +145,7 @@ def test_newton_converges_to_the_shape_a_hundred_fold_tighter_tolerance_gives():
     a few nm away along a soft mode and move with the tolerance; see docs/model.md.)"""
     scene = small_tethered()
     ends = {}
-    for label, update in (("lbfgs", {}), ("newton", {"method": "newton"}),
+    for label, update in (("lbfgs", {"method": "lbfgs"}), ("newton", {"method": "newton"}),
                           ("tight", {"method": "newton", "grad_tol": 1e-5})):
         run = tm.build(scene)
         records = list(tm.Simulation(run, t_end=0.2, settings=run.settings.model_copy(update=update)))

@@ -146,7 +146,7 @@ def test_dict_round_trip():
                      "initial": {"shape": "hairpin", "flat": 20.0, "turn": 50.0, "tip_y": 12.5}},
         "effects": {
             "bending": {"mu_bend": 82.0}, "area": {"mu_area": 1e-3}, "tension": {"sigma": 0.02},
-            "area_local": {"mu_area_local": 1e-3, "alpha": 0.5, "beta": 2.0}, "push": {"mu_push": 1e3},
+            "area_local": {"mu_area_local": 1e-3, "alpha": 0.5, "beta": 2.0}, "push": {"mu_push": 1e3, "predictor": "elastic"},
             "tether": {"mu_tether": 1.0, "f_max": 10.0, "predictor": False}, "pull": {"mu_pull": 0.01}, "volume": {"mu_vol": 1e-4},
             "rear": {"mu_rear": 100.0, "direction": [0.0, 0.6, 0.8]}, "edges": {"mu_edge": 100.0},
             "tangential": {"mu_tan": 1e-2},

@@ -85,3 +85,15 @@ def test_a_simulation_takes_an_optimizer_factory():
     assert [r.step for r in records] == [0, 1]
     assert all(0 < r.iterations <= 3 * 2 and r.outer_iterations == 2 for r in records)
     assert not any(r.converged for r in records)  # 3 iterations cannot reach 1e-4 of the force scale
+
+
+def test_times_are_whole_multiples_of_dt_not_accumulated_floats():
+    """0.1 + 0.1 + 0.1 is 0.30000000000000004 in floats; the loop counts in fractions of dt."""
+    sim = tm.Simulation(tm.build(small_minimal(t_end=0.3)))
+    times = [record.time for record in sim]
+    assert times == [0.0, 0.1, 0.2, 0.3]
+    state = sim.state()
+    assert state.exact_time == (3, 10)
+    other = tm.Simulation(tm.build(small_minimal(t_end=0.3)))
+    other.restore(tm.SimulationState.from_dict({k: v for k, v in state.to_dict().items() if k != "exact_time"}))
+    assert other.time == 0.3 and other.done  # a checkpoint without the fraction: from the decimal time

@@ -82,7 +82,8 @@ def _describe_scene(scene, run) -> list[str]:
         steps = int(round(scene.time.t_end / scene.time.dt))
         lines.append(f"  time: dt = {scene.time.dt:g} s, t_end = {scene.time.t_end:g} s: the relaxation (step 0) "
                      f"and {_plural(steps, 'step')}, {steps + 1} records (more where events refine a step)")
-    lines.append(f"  solver: grad_tol = {s.grad_tol:g} of the force scale, max_iter = {s.max_iter}, "
+    iterations = f"max_iter = {s.max_iter}, " if s.method == "lbfgs" else ""
+    lines.append(f"  solver: {s.method}, grad_tol = {s.grad_tol:g} of the force scale, {iterations}"
                  f"max_outer = {s.max_outer}, fixed_point_tol = {s.fixed_point_tol:g} nm, "
                  f"reparametrize = {str(s.reparametrize).lower()}")
     return lines

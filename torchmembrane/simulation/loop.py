@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import time as _time
+from fractions import Fraction
 from collections.abc import Iterator
 
 import torch
@@ -110,18 +111,30 @@ class Simulation:
         self.optimizer = optimizer
         self.before = sorted((p for p in run.processes if p.phase == "before"), key=lambda p: p.order)
         self.after = [p for p in run.processes if p.phase == "after"]
-        self.step_index, self.time, self.relaxed = 0, 0.0, False
+        # times are exact fractions of the decimal dt and t_end (0.1 s = 1/10 s), sums of whole steps and
+        # their sub-steps, so that t = 1 s after ten steps is 1.0 and not 0.9999999999999999
+        self._dt, self._t_end = Fraction(str(self.dt)), Fraction(str(self.t_end))
+        self.step_index, self._time, self.relaxed = 0, Fraction(0), False
+
+    @property
+    def time(self) -> float:
+        """The current time in s (exact as a fraction of dt; the nearest float)."""
+        return float(self._time)
 
     @property
     def done(self) -> bool:
-        return self.relaxed and self.time >= self.t_end - 1e-9 * self.dt
+        return self.relaxed and self._time >= self._t_end
 
     def state(self) -> SimulationState:
-        return capture(self.run, self.step_index, self.time, self.relaxed)
+        state = capture(self.run, self.step_index, self.time, self.relaxed)
+        state.exact_time = (self._time.numerator, self._time.denominator)
+        return state
 
     def restore(self, state: SimulationState) -> None:
         restore(self.run, state)
-        self.step_index, self.time, self.relaxed = state.step, state.time, state.relaxed
+        exact = state.exact_time
+        self._time = Fraction(*exact) if exact is not None else Fraction(str(state.time))  # older checkpoints
+        self.step_index, self.relaxed = state.step, state.relaxed
 
     def _context(self, dt: float, target_time: float) -> StepContext:
         return StepContext(self.problem, self.time, dt, self.run.generator, self.run.motion, target_time)
@@ -140,13 +153,16 @@ class Simulation:
             summary.add(solve(self.problem, self.optimizer, self.settings, self.coordinates))
         return summary, events
 
+    def substeps(self) -> int:
+        """Into how many sub-steps the next step is cut (with ``refine_events``; the most any process asks)."""
+        if not self.refine_events:
+            return 1
+        ctx = self._context(self.dt, float(min(self._time + self._dt, self._t_end)))
+        return max([1] + [p.substeps(ctx) for p in self.run.processes])
+
     def step_length(self) -> float:
         """The next step (s): dt, cut where a process asks for sub-steps (with ``refine_events``)."""
-        if not self.refine_events:
-            return self.dt
-        ctx = self._context(self.dt, min(self.time + self.dt, self.t_end))
-        substeps = max([1] + [p.substeps(ctx) for p in self.run.processes])
-        return self.dt / substeps
+        return self.dt / self.substeps()
 
     def step(self) -> StepRecord:
         """The initial relaxation (first call), else one time step; its record."""
@@ -155,16 +171,16 @@ class Simulation:
         if self.relaxed:
             if self.done:
                 raise RuntimeError(f"the simulation has reached t_end = {self.t_end:g} s")
-            t_new = min(self.time + self.step_length(), self.t_end)
-            ctx = self._context(t_new - self.time, t_new)
+            t_new = min(self._time + self._dt / self.substeps(), self._t_end)
+            ctx = self._context(float(t_new - self._time), float(t_new))
             for process in self.before:
                 events += process.step(ctx)
         else:
-            t_new = self.time
+            t_new = self._time
         summary, solved = self.solve()
         events += solved
         if self.relaxed:
-            self.time, self.step_index = t_new, self.step_index + 1
+            self._time, self.step_index = t_new, self.step_index + 1
         self.relaxed = True
         return self.record(summary, events, _time.perf_counter() - start)
 

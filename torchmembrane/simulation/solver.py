@@ -31,6 +31,12 @@ from .problem import QuasistaticProblem
 from .sections import SolverConfig
 
 
+# Newton's Levenberg shift, relative to the Hessian's mean diagonal (raised until definite): the soft modes
+# of the section 4 scene (eigenvalues ~0.002 pN/nm against a mean diagonal ~3) turned float32's gradient
+# noise (~0.1 pN) into nm-sized moves, and 6.1 nm of drift by t = 2 s with 1e-6; 1e-3 gives 2.7 nm in
+# float32 and leaves float64 where it was (Hausdorff t0-t2 2.152 against 2.158 nm; docs/hard-cases.md)
+NEWTON_SHIFT = 1e-3
+
 COORDINATES = {"normal": NormalCoordinates, "control_points": ControlPointCoordinates}
 
 
@@ -75,6 +81,7 @@ class _Inner:
     iterations: int
     evaluations: int
     line_search_steps: int
+    energy: float = math.nan  # the objective where it stopped (Newton steps)
 
 
 def _inner_step(optimizer, closure, tol: float) -> _Inner:
@@ -118,7 +125,7 @@ def _newton_step(apply, coords, closure, energy: float) -> _Inner:
         with torch.no_grad():
             params.copy_(start)
         closure()
-    return _Inner(ls.ok, 1, ls.evaluations + (0 if ls.ok else 1), ls.evaluations)
+    return _Inner(ls.ok, 1, ls.evaluations + (0 if ls.ok else 1), ls.evaluations, ls.value)
 
 
 def solve(problem: QuasistaticProblem, optimizer, config: SolverConfig, coordinates=None) -> SolveSummary:
@@ -160,7 +167,8 @@ def solve(problem: QuasistaticProblem, optimizer, config: SolverConfig, coordina
         if config.method == "newton":
             # a new Hessian every step: keeping one while |g| fell (a chord step) took more steps than it
             # saved, on the section 4 scene (docs/model.md)
-            hessian = problem.exact_hessian(coords.directions(), coords.reduction()).factorize(params)
+            hessian = problem.exact_hessian(coords.directions(), coords.reduction()).factorize(params,
+                                                                                                shift=NEWTON_SHIFT)
             step = _newton_step(hessian, coords, closure, float(total))
             out.outer_iterations += 1
             out.iterations += step.iterations

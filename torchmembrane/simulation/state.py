@@ -24,6 +24,8 @@ class SimulationState:
             None without obstacles.
         processes: name -> ``Process.state()`` of every process.
         generator: the run's torch.Generator state (a uint8 tensor).
+        exact_time: (numerator, denominator) of the time as an exact fraction (the loop counts
+            time in fractions of dt); None in checkpoints written before it was kept.
     """
 
     step: int
@@ -33,6 +35,7 @@ class SimulationState:
     obstacles: dict | None
     processes: dict
     generator: torch.Tensor
+    exact_time: tuple[int, int] | None = None
 
     def to_dict(self) -> dict:
         """Plain containers of tensors and numbers (loadable with ``torch.load(weights_only=True)``)."""
@@ -40,10 +43,11 @@ class SimulationState:
 
     @classmethod
     def from_dict(cls, data: dict) -> "SimulationState":
-        missing = [f.name for f in dataclasses.fields(cls) if f.name not in data]
+        required = [f.name for f in dataclasses.fields(cls) if f.default is dataclasses.MISSING]
+        missing = [name for name in required if name not in data]
         if missing:
             raise ValueError(f"not a simulation state: missing {', '.join(missing)}")
-        return cls(**{f.name: data[f.name] for f in dataclasses.fields(cls)})
+        return cls(**{f.name: data[f.name] for f in dataclasses.fields(cls) if f.name in data})
 
 
 def capture(run, step: int, time: float, relaxed: bool) -> SimulationState:

@@ -75,8 +75,10 @@ BENCHMARKS: list[Benchmark] = [
         "solver",
         "bench_solver.py",
         "One quasistatic step of the section 4 scene (tethered_obstacles.toml; steps ending at t = 0.1, 0.6, "
-        "1.5 s), from the same state to the same gradient tolerance: our preconditioned L-BFGS against "
-        "torch.optim.LBFGS (strong Wolfe) and scipy's L-BFGS-B.",
+        "1.5 s), from the same state to the same gradient tolerance: our preconditioned L-BFGS and our Newton "
+        "with the exact Hessian against torch.optim.LBFGS (strong Wolfe) and scipy's L-BFGS-B.  One inner "
+        "minimization on the frozen problem, without the elastic predictor, so the obstacle starts 10 nm "
+        "inside the membrane (E = 1e5 pN nm): the start where Newton is weakest.",
         args=(),
         quick_args=("--quick", "--n1", "9", "--n2", "13", "--no-write"),
     ),
@@ -84,7 +86,10 @@ BENCHMARKS: list[Benchmark] = [
         "scene",
         "bench_scene.py",
         "The section 4 scene: the solver's time per quasistatic step against resolution (relaxation, then "
-        "three 0.1 s steps of the growing bulge), and the whole scene from 0 to 3 s at the shipped resolution.",
+        "three 0.1 s steps of the growing bulge), and the whole scene from 0 to 3 s at the shipped resolution, "
+        "with the shipped Newton beside the L-BFGS it replaced (benchmarks/_scenes.py).  The two settle in "
+        "different equilibria (docs/model.md, \"why Newton and L-BFGS end apart\"), so their rupture times "
+        "differ by more than the solve tolerance explains; the same F_max (2.1 pN) for both.",
         args=(),
         quick_args=("--quick",),
     ),

@@ -280,3 +280,26 @@ def test_the_reparametrizer_exact_hessian_is_the_autograd_one(target):
     shift = float(mine.diagonal().mean() - reference_h.diagonal().mean())  # the definite shift tau I
     assert torch.allclose(mine - shift * torch.eye(x.numel(), dtype=x.dtype), reference_h, rtol=0,
                           atol=1e-9 * float(reference_h.abs().max()))
+
+
+def test_a_failed_newton_line_search_restores_the_point():
+    """A Newton step whose trial points all have non-finite energies ends with the start restored."""
+    from types import SimpleNamespace
+
+    from torchmembrane.simulation.solver import _newton_step
+
+    x = torch.nn.Parameter(torch.tensor([0.0, 0.0], dtype=torch.float64))
+    coords = SimpleNamespace(parameter=x)
+
+    def closure():
+        x.grad = None
+        value = ((x - 1.0) ** 2).sum()
+        value = value if bool((x == 0).all()) else value * float("nan")  # every trial point is NaN
+        value.backward()
+        return value.detach(), {}
+
+    energy = float(closure()[0])
+    step = _newton_step(lambda g: 0.5 * g, coords, closure, energy)
+    assert not step.converged and step.energy == energy
+    assert torch.equal(x.detach(), torch.zeros(2, dtype=torch.float64))
+    assert torch.equal(x.grad, torch.tensor([-2.0, -2.0], dtype=torch.float64))  # the start's gradient again

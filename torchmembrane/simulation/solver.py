@@ -16,6 +16,11 @@ more than ``fixed_point_tol``.
 
 The optimizer is any closure-based torch optimizer over the unknowns' parameter:
 ``torch.optim.LBFGS`` works through the same calls (without a preconditioner).
+
+With ``config.method = "newton"`` every outer iteration takes one Newton step instead of an
+inner minimization: freeze, re-base, d = -H^-1 g with H the exact sparse Hessian in the
+unknowns (QuasistaticProblem.exact_hessian, shifted by at least ``NEWTON_SHIFT`` of its mean
+diagonal until definite), then backtracking from t = 1.  The stopping test is the same.
 """
 from __future__ import annotations
 
@@ -174,6 +179,10 @@ def solve(problem: QuasistaticProblem, optimizer, config: SolverConfig, coordina
             out.iterations += step.iterations
             out.evaluations += step.evaluations
             out.line_search_steps += step.line_search_steps
+            if not step.converged:  # no decrease along the Newton direction: the next iteration would repeat it
+                out.converged = False
+                out.reason = f"the Newton step's line search failed (|g| = {grad:.2e} pN against {tol:.2e})"
+                return out
             continue
         if preconditioned:
             if hessian is None or not inner.converged:  # rebuilt only when the last inner solve ran out of

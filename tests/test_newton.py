@@ -303,3 +303,19 @@ def test_a_failed_newton_line_search_restores_the_point():
     assert not step.converged and step.energy == energy
     assert torch.equal(x.detach(), torch.zeros(2, dtype=torch.float64))
     assert torch.equal(x.grad, torch.tensor([-2.0, -2.0], dtype=torch.float64))  # the start's gradient again
+
+
+def test_a_relative_fixed_point_tolerance_scales_with_the_grid_spacing():
+    from torchmembrane.simulation.sections import SolverConfig
+    from torchmembrane.simulation.solver import fixed_point_tolerance
+
+    ends = []
+    for scale in (1.0, 1.4):  # the minimal scene with every length 1.4 times longer
+        data = tomllib.loads((ROOT / "experiments" / "scenes" / "minimal.toml").read_text())
+        data["membrane"].update(n1=9, n2=9, q=2, x_max=400.0 * scale)
+        data["membrane"]["initial"]["L2"] = 400.0 * scale
+        run = tm.build(tm.Scene.from_dict(data))
+        ends.append(fixed_point_tolerance(run.problem, SolverConfig(fixed_point_rel=1e-3)))
+        assert fixed_point_tolerance(run.problem, SolverConfig(fixed_point_tol=0.01)) == 0.01  # absolute: fixed
+    assert ends[0] == pytest.approx(1e-3 * 400.0 / 8)  # h = 50 nm
+    assert ends[1] == pytest.approx(1.4 * ends[0])

@@ -83,9 +83,10 @@ def _describe_scene(scene, run) -> list[str]:
         lines.append(f"  time: dt = {scene.time.dt:g} s, t_end = {scene.time.t_end:g} s: the relaxation (step 0) "
                      f"and {_plural(steps, 'step')}, {steps + 1} records (more where events refine a step)")
     iterations = f"max_iter = {s.max_iter}, " if s.method == "lbfgs" else ""
+    moves = (f"fixed_point_rel = {s.fixed_point_rel:g} of the grid spacing" if s.fixed_point_rel is not None
+             else f"fixed_point_tol = {s.fixed_point_tol:g} nm")
     lines.append(f"  solver: {s.method}, grad_tol = {s.grad_tol:g} of the force scale, {iterations}"
-                 f"max_outer = {s.max_outer}, fixed_point_tol = {s.fixed_point_tol:g} nm, "
-                 f"reparametrize = {str(s.reparametrize).lower()}")
+                 f"max_outer = {s.max_outer}, {moves}, reparametrize = {str(s.reparametrize).lower()}")
     return lines
 
 

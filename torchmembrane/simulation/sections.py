@@ -239,6 +239,8 @@ class SolverConfig(Config):
         history: quasi-Newton memory.
         max_outer: fixed-point (outer) iterations.
         fixed_point_tol: largest move (nm) of a contact point at convergence.
+        fixed_point_rel: the same as a fraction of the smaller grid spacing min(h1, h2), which
+            then replaces ``fixed_point_tol``: a tolerance that scales with the scene.
         coordinates: the unknowns, "control_points" (free xyz, the paper's) or "normal"
             (normal displacements of the control points, simulation.coordinates).
         reparametrize: move the parametrization towards the initial one (shape kept)
@@ -258,6 +260,9 @@ class SolverConfig(Config):
                                              "re-projects the contact points, then minimizes")
     fixed_point_tol: Positive = Field(1e-3, description="converged when no contact point moved more than "
                                                         "this, nm")
+    fixed_point_rel: Optional[Positive] = Field(None, description=(
+        "the contact-move tolerance as a fraction of the smaller grid spacing min(h1, h2) instead of "
+        "fixed_point_tol, so that it scales with the scene (unset: fixed_point_tol, in nm)"))
     coordinates: choice("control_points", "normal") = Field("control_points", description=(
         'the unknowns: "control_points" (free xyz of the control points, the paper\'s) or "normal" '
         "(normal displacements of the control points)"))

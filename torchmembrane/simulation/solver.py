@@ -12,7 +12,8 @@ cheap sparse product and LU); the quasi-Newton memory starts afresh with it.  Ev
 effect resets what it keeps per solve at its start (a friction's reference).  The
 solve stops when the largest gradient component is below ``grad_tol`` times the
 scene's force scale (the inner solve stops at half of it) and no contact point moved
-more than ``fixed_point_tol``.
+more than :func:`fixed_point_tolerance` (``fixed_point_tol`` nm, or ``fixed_point_rel`` of
+the grid spacing).
 
 The optimizer is any closure-based torch optimizer over the unknowns' parameter:
 ``torch.optim.LBFGS`` works through the same calls (without a preconditioner).
@@ -67,6 +68,14 @@ def force_scale(problem: QuasistaticProblem) -> float:
     """The largest force of the scene in pN, at least 1 pN: the largest of the effects' force scales."""
     grid = problem.membrane.grid
     return max([1.0] + [effect.force_scale(grid) for effect in problem.effects])
+
+
+def fixed_point_tolerance(problem: QuasistaticProblem, config: SolverConfig) -> float:
+    """The largest contact move (nm) at convergence: fixed_point_rel * min(h1, h2), else fixed_point_tol."""
+    if config.fixed_point_rel is not None:
+        grid = problem.membrane.grid
+        return config.fixed_point_rel * min(grid.h1, grid.h2)
+    return config.fixed_point_tol
 
 
 def make_coordinates(problem: QuasistaticProblem, config: SolverConfig):
@@ -144,6 +153,7 @@ def solve(problem: QuasistaticProblem, optimizer, config: SolverConfig, coordina
     """
     out = SolveSummary()
     tol = config.grad_tol * force_scale(problem)
+    fixed_tol = fixed_point_tolerance(problem, config)
     coords = coordinates if coordinates is not None else ControlPointCoordinates(problem.membrane)
     params = coords.parameter
     problem.start_solve()
@@ -164,7 +174,7 @@ def solve(problem: QuasistaticProblem, optimizer, config: SolverConfig, coordina
             bad = [name for name, value in parts.items() if not math.isfinite(float(value))]
             raise FloatingPointError("the energy or its gradient is not finite at the start of an outer iteration"
                                      + (f" (terms: {', '.join(bad)})" if bad else ""))
-        if grad <= tol and moved <= config.fixed_point_tol:
+        if grad <= tol and moved <= fixed_tol:
             out.converged, out.reason = True, f"|g| = {grad:.2e} <= {tol:.2e} pN, contacts moved {moved:.1e} nm"
             return out
         if outer == config.max_outer:
@@ -197,5 +207,5 @@ def solve(problem: QuasistaticProblem, optimizer, config: SolverConfig, coordina
         out.line_search_steps += inner.line_search_steps
     out.converged = False
     out.reason = (f"no convergence in {config.max_outer} outer iterations (|g| = {out.grad_norm:.2e} pN against "
-                  f"{tol:.2e}, contacts moved {moved:.1e} nm against {config.fixed_point_tol:.1e})")
+                  f"{tol:.2e}, contacts moved {moved:.1e} nm against {fixed_tol:.1e})")
     return out

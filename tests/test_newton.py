@@ -162,21 +162,24 @@ def test_the_method_is_validated_by_the_scene():
         tm.Scene.from_dict(data)
 
 
+def pressed_minimal():
+    """The small minimal scene's problem, as after a solve, and an obstacle target 5 nm beyond the contact."""
+    data = tomllib.loads((ROOT / "experiments" / "scenes" / "minimal.toml").read_text())
+    data["membrane"].update(n1=9, n2=9, q=2)
+    problem = tm.build(tm.Scene.from_dict(data)).problem
+    problem.start_solve()  # the friction's reference shape
+    problem.freeze()
+    d, normals = problem.contact_distances()
+    return problem, problem.obstacles.points + (d[:, None] + 5.0) * normals  # d - (target - F) . n = -5
+
+
 @pytest.mark.parametrize("elastic", [False, True])
 def test_the_push_predictor_puts_the_surface_in_contact_with_a_moved_obstacle(elastic):
     from torchmembrane.effects.push import touch_pushing_obstacles
 
-    data = tomllib.loads((ROOT / "experiments" / "scenes" / "minimal.toml").read_text())
-    data["membrane"].update(n1=9, n2=9, q=2)
     ends = {}
     for predict in (False, True):
-        run = tm.build(tm.Scene.from_dict(copy.deepcopy(data)))
-        problem = run.problem
-        problem.start_solve()  # the friction's reference shape, as after a solve
-        problem.freeze()
-        d, normals = problem.contact_distances()
-        # move the obstacle 5 nm beyond the contact, against the normal: it would end 5 nm outside
-        target = problem.obstacles.points + (d[:, None] + 5.0) * normals  # d - (target - F) . n = -5
+        problem, target = pressed_minimal()  # the obstacle would end 5 nm outside
         if predict:
             assert touch_pushing_obstacles(problem, target, elastic=elastic) == 1
         problem.obstacles.move_to(target)
@@ -189,16 +192,10 @@ def test_the_push_predictor_puts_the_surface_in_contact_with_a_moved_obstacle(el
 def test_the_elastic_push_predictor_costs_less_bending_than_the_local_one():
     from torchmembrane.effects.push import touch_pushing_obstacles
 
-    data = tomllib.loads((ROOT / "experiments" / "scenes" / "minimal.toml").read_text())
-    data["membrane"].update(n1=9, n2=9, q=2)
     bending = {}
     for elastic in (False, True):
-        run = tm.build(tm.Scene.from_dict(copy.deepcopy(data)))
-        problem = run.problem
-        problem.start_solve()  # the friction's reference shape, as after a solve
-        problem.freeze()
-        d, normals = problem.contact_distances()
-        touch_pushing_obstacles(problem, problem.obstacles.points + (d[:, None] + 5.0) * normals, elastic=elastic)
+        problem, target = pressed_minimal()
+        touch_pushing_obstacles(problem, target, elastic=elastic)
         with torch.no_grad():
             bending[elastic] = float(problem()[1]["bending"])
     assert bending[True] < 0.5 * bending[False]

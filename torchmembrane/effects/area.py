@@ -32,20 +32,24 @@ class AreaEffect(Effect):
         target = self.config.target if self.config.target is not None else float(context.geometry.area)
         return {"area": AreaGlobal(self.config.mu_area, target)}
 
-    def hessian(self, problem) -> HessianShare:
-        """The rank-one Gauss-Newton part 2 mu_area (dA/dX)(dA/dX)^T."""
+    def _area_and_gradient(self, problem) -> tuple[float, torch.Tensor]:
+        """A (nm^2) and dA/dX (3C,) at the current shape."""
         x = problem.membrane.control_points
         with torch.enable_grad():
-            (grad,) = torch.autograd.grad(problem.membrane().area, x)
-        return HessianShare(low_rank=[(2 * self.config.mu_area) ** 0.5 * grad.reshape(-1)])
+            area = problem.membrane(second_order=False).area
+            (grad,) = torch.autograd.grad(area, x)
+        return float(area), grad.reshape(-1)
+
+    def hessian(self, problem) -> HessianShare:
+        """The rank-one Gauss-Newton part 2 mu_area (dA/dX)(dA/dX)^T."""
+        _, grad = self._area_and_gradient(problem)
+        return HessianShare(low_rank=[(2 * self.config.mu_area) ** 0.5 * grad])
 
     def exact_hessian(self, problem) -> HessianShare:
         """d2/dX2 mu (A - A0)^2 = 2 mu (dA/dX)(dA/dX)^T + 2 mu (A - A0) d2A/dX2 (the second a local density)."""
-        share = self.hessian(problem)
-        with torch.no_grad():
-            slope = 2 * self.config.mu_area * (float(problem.membrane(second_order=False).area) - self.term.target_area)
-        share.densities.append(AreaCurvature(slope))
-        return share
+        area, grad = self._area_and_gradient(problem)
+        slope = 2 * self.config.mu_area * (area - self.term.target_area)
+        return HessianShare(low_rank=[(2 * self.config.mu_area) ** 0.5 * grad], densities=[AreaCurvature(slope)])
 
 
 class AreaCurvature:

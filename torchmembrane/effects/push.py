@@ -26,7 +26,7 @@ class PushConfig(Config):
 
 
 @torch.no_grad()
-def contact_moves(problem, new_points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def contact_moves(problem, new_points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Which contacts the surface should follow as the obstacles move to ``new_points``, and how far.
 
     At the contact point s* (re-projected here) an obstacle moving by Delta changes its distance
@@ -37,7 +37,7 @@ def contact_moves(problem, new_points: torch.Tensor) -> tuple[torch.Tensor, torc
     * any other obstacle that would end outside (d' < 0) just touches: delta = -d';
     * the rest are left alone.
 
-    Returns the mask (M,) of the contacts that move and delta (M,) in nm.
+    Returns the mask (M,) of the contacts that move, delta (M,) in nm and the normals n (M, 3).
     """
     obstacles = problem.obstacles
     problem.freeze()
@@ -49,7 +49,7 @@ def contact_moves(problem, new_points: torch.Tensor) -> tuple[torch.Tensor, torc
         keep |= obstacles.tethered & (d > 0) & (d < tether.breaking_distances(d, obstacles.f_max))
     touch = ~keep & (d - along < 0)
     delta = torch.where(keep, along, torch.where(touch, along - d, torch.zeros_like(d)))
-    return (keep | touch) & (delta != 0), delta
+    return (keep | touch) & (delta != 0), delta, normals
 
 
 @torch.no_grad()
@@ -72,10 +72,9 @@ def touch_pushing_obstacles(problem, new_points: torch.Tensor, elastic: bool = F
     obstacles = problem.obstacles
     if obstacles is None or len(obstacles) == 0:
         return 0
-    mask, delta = contact_moves(problem, new_points)
+    mask, delta, normals = contact_moves(problem, new_points)
     if not bool(mask.any()):
         return 0
-    _, normals = problem.contact_distances()
     if not elastic:
         return move_surface_at_contacts(problem, mask, delta[:, None] * normals)
     from ..simulation.coordinates import NormalCoordinates  # effects sit below simulation: no cycle at import

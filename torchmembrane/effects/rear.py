@@ -47,15 +47,18 @@ class RearEffect(Effect):
             self._basis_key, self._basis = key, point_basis(problem.membrane.grid, params)
         return self._basis
 
+    def _gram(self, problem, line) -> scipy.sparse.csc_matrix:
+        """2 mu_rear sum_k w_k (phi_k phi_k^T) kron (d d^T) at the samples of ``line``."""
+        params = line.geometry.params.cpu().double().numpy()
+        weights = 2 * self.config.mu_rear * line.weights.cpu().double().numpy()
+        direction = self.term.direction.cpu().double().numpy()
+        return point_gram(problem.membrane.grid, params, weights, direction, basis=self._line_basis(problem, params))
+
     def hessian(self, problem) -> HessianShare:
         """The local part 2 mu_rear sum_k w_k (phi_k phi_k^T) kron (d d^T) of the penalty."""
         with torch.no_grad():
             line = problem.membrane.boundary(problem.points_per_cell)
-        params = line.geometry.params.cpu().double().numpy()
-        weights = 2 * self.config.mu_rear * line.weights.cpu().double().numpy()
-        direction = self.term.direction.cpu().double().numpy()
-        return HessianShare(matrices=[point_gram(problem.membrane.grid, params, weights, direction,
-                                                 basis=self._line_basis(problem, params))])
+        return HessianShare(matrices=[self._gram(problem, line)])
 
     def exact_hessian(self, problem) -> HessianShare:
         """2 mu_rear [sum_k w_k (phi_k phi_k^T) kron (d d^T) - u u^T / W], u = sum_k w_k phi_k kron d.
@@ -65,9 +68,9 @@ class RearEffect(Effect):
         common move of both rear lines along d costs nothing.  The length weights w_k are held
         (their change with the shape enters with (h_k - m), which vanishes for a planar rear).
         """
-        share = self.hessian(problem)
         with torch.no_grad():
             line = problem.membrane.boundary(problem.points_per_cell)
+        share = HessianShare(matrices=[self._gram(problem, line)])
         grid = problem.membrane.grid
         index, phi = self._line_basis(problem, line.geometry.params.cpu().double().numpy())  # (B, 12), (6, B, 12)
         w = line.weights.cpu().double().numpy()

@@ -5,7 +5,7 @@ depends on that point's 18 numbers D_i = (r, r_1, r_2, r_11, r_12, r_22)(s_i) on
 (bending, local area, tangential friction, and push/tether distances taken at a
 fixed nearest point).  Their Hessian with respect to D is block diagonal, 18 x 18 per
 point, so 18 Hessian-vector products with the probe vectors e_k repeated at every
-point give all blocks at once.  Each block is projected onto the positive
+point give all blocks at once (one batched pass, optim.hessian.block_hessians).  Each block is projected onto the positive
 semidefinite cone (negative eigenvalues set to zero), mapped to the 12 control points
 of its triangle,
 
@@ -25,21 +25,7 @@ import scipy.sparse
 import scipy.sparse.linalg
 import torch
 
-
-def block_hessians(local_energy: Callable[[torch.Tensor], torch.Tensor], derivs: torch.Tensor) -> torch.Tensor:
-    """Per-point Hessians (N, 18, 18) of a sum of per-point densities of D (6, N, 3)."""
-    d = derivs.detach().clone().requires_grad_(True)
-    with torch.enable_grad():
-        (grad,) = torch.autograd.grad(local_energy(d), d, create_graph=True)
-        cols = []
-        for k in range(18):
-            probe = torch.zeros_like(d)
-            probe[k // 3, :, k % 3] = 1.0
-            (hv,) = torch.autograd.grad(grad, d, probe, retain_graph=k < 17, allow_unused=True)
-            hv = torch.zeros_like(d) if hv is None else hv
-            cols.append(hv.permute(1, 0, 2).reshape(-1, 18))  # (N, 18) column k of every block
-    h = torch.stack(cols, dim=-1).detach()  # (N, 18, 18)
-    return 0.5 * (h + h.transpose(1, 2))
+from .hessian import block_hessians  # the per-point blocks, one batched pass (also the Newton solver's)
 
 
 def definite_lu(mat: scipy.sparse.spmatrix, shift: float = 1e-6, max_tries: int = 12):

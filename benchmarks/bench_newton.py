@@ -47,6 +47,7 @@ def main(argv=None) -> None:
 
     torch.set_num_threads(args.threads)
     clock = defaultdict(float)
+    calls = defaultdict(int)  # outermost calls of each part
     active = []  # the timed calls in progress: only the outermost one counts
 
     def timed(owner, name, label):
@@ -61,6 +62,7 @@ def main(argv=None) -> None:
                 return original(*a, **k)
             finally:
                 clock[label] += time.perf_counter() - start
+                calls[label] += 1
                 active.pop()
 
         setattr(owner, name, wrapper)
@@ -87,13 +89,15 @@ def main(argv=None) -> None:
     print(f"Section 4 scene, {base['membrane']['n1']} x {base['membrane']['n2']}, relaxation and steps to "
           f"t = {t_end:g} s; per step (s), the relaxation included as one step:\n")
     print("| method | steps | wall / step (s) | / lbfgs | evaluations / step | outer iterations / step | "
-          + " | ".join(parts) + " | rest | converged | energy at the end (pN nm) |")
-    print("|---" * (9 + len(parts)) + "|")
+          + " | ".join(parts) + " | rest | Hessian builds / step | per build (ms) | converged "
+          "| energy at the end (pN nm) |")
+    print("|---" * (11 + len(parts)) + "|")
     reference = None
     for method in ("lbfgs", "newton"):
         run = build(Scene.from_dict(configured(base, method)))
         sim = Simulation(run, t_end=t_end)
         clock.clear()
+        calls.clear()
         start = time.perf_counter()
         records = list(sim)
         wall = time.perf_counter() - start
@@ -105,7 +109,8 @@ def main(argv=None) -> None:
         print(f"| {method} | {n} | {per:.3f} | {per / reference:.2f} | "
               f"{sum(r.evaluations for r in records) / n:.1f} | {sum(r.outer_iterations for r in records) / n:.1f} | "
               + " | ".join(f"{spent[k] / n:.3f}" for k in parts)
-              + f" | {rest / n:.3f} | {sum(r.converged for r in records)}/{n} | {records[-1].energy:.4f} |")
+              + f" | {rest / n:.3f} | {calls['Hessian'] / n:.1f} | {1e3 * clock['Hessian'] / max(calls['Hessian'], 1):.0f} "
+              f"| {sum(r.converged for r in records)}/{n} | {records[-1].energy:.4f} |")
 
     print("\nOne Newton step (the 0.1 s step after the relaxation) against resolution:\n")
     print("| n1 x n2 | unknowns | step (s) | evaluations | Hessian (s) | evaluations (s) | re-parametrization (s) |")

@@ -38,7 +38,7 @@ class AreaEffect(Effect):
         with torch.enable_grad():
             area = problem.membrane(second_order=False).area
             (grad,) = torch.autograd.grad(area, x)
-        return float(area), grad.reshape(-1)
+        return float(area.detach()), grad.reshape(-1)
 
     def hessian(self, problem) -> HessianShare:
         """The rank-one Gauss-Newton part 2 mu_area (dA/dX)(dA/dX)^T."""

@@ -150,7 +150,8 @@ def test_dict_round_trip():
             "tether": {"mu_tether": 1.0, "f_max": 10.0, "predictor": False}, "pull": {"mu_pull": 0.01}, "volume": {"mu_vol": 1e-4},
             "rear": {"mu_rear": 100.0, "direction": [0.0, 0.6, 0.8]}, "edges": {"mu_edge": 100.0},
             "tangential": {"mu_tan": 1e-2},
-            "leading_edge": {"mu_le_bend": 1e5, "width": 20.0},
+            "leading_edge": {"width": 20.0, "kappa_bar": 0.01, "mu_inex": 0.5, "mu_le_bend": 1e5,
+                             "mu_curv": 1e3, "mu_sym": 1.0},
         },
         "obstacles": [
             {"position": [1.0, 2.0, 3.0], "tethered": False, "motion": {"kind": "fixed"}},
@@ -167,7 +168,7 @@ def test_dict_round_trip():
     scene = Scene.from_dict(data)
     assert scene.to_dict() == data
     assert Scene.from_dict(json.loads(json.dumps(scene.to_dict()))) == scene
-    assert scene.effects.leading_edge["width"] == 20.0
+    assert scene.effects.leading_edge.width == 20.0
     assert scene.filaments.active == ("polymerization", "capping")
 
 
@@ -315,7 +316,7 @@ def test_non_positive_moduli_are_refused(tmp_path, key, value, field):
     ("[effects.volume]\nmu_vol = -1e-3", "effects.volume.mu_vol"),
     ("[effects.tangential]\nmu_tan = 0.0", "effects.tangential.mu_tan"),
     ("[effects.area_local]\nmu_area_local = 0.0\nalpha = 0.5\nbeta = 2.0", "effects.area_local.mu_area_local"),
-    ("[effects.leading_edge]\nwidth = 0.0", "effects.leading_edge.width"),
+    ("[effects.leading_edge]\nwidth = 0.0\nkappa_bar = 0.01", "effects.leading_edge.width"),
     ("[filaments.capping]\np_cap = -0.1", "filaments.capping.p_cap"),
 ])
 def test_non_positive_moduli_of_the_other_sections_are_refused(tmp_path, section, value):
@@ -440,12 +441,6 @@ def test_reparametrize_settings_reach_the_reparametrizer():
 
 def test_unimplemented_sections_parse_but_are_not_supported(tmp_path):
     path = tmp_path / "le.toml"
-    path.write_text(BASE + "\n[effects.leading_edge]\nmu_le_bend = 1e5\n")
-    scene = load_scene(path)
-    assert scene.effects.leading_edge["mu_le_bend"] == 1e5
-    with pytest.raises(NotImplementedError, match=r"^effects\.leading_edge is not implemented yet"):
-        scene.check_supported()
-
     path.write_text(BASE + "\n[filaments.polymerization]\nk_max = 50.0\n[filaments.branching]\nk_br_max = 1.0\n")
     scene = load_scene(path)
     assert scene.filaments.active == ("polymerization", "branching")

@@ -1,6 +1,17 @@
-"""The local area penalty (paper section 3.2): sqrt(a) kept within [alpha, beta] sqrt(a0)."""
+"""The local area penalty (paper section 3.2): sqrt(a) kept within [alpha, beta] sqrt(a0).
+
+sqrt(a0) is the initial area element times a profile in s2 that is ``a0_front`` at the
+middle line s2 = L2/2 (a hairpin's tip) and ``a0_rear`` at the rear lines s2 = 0, L2:
+
+    m(s2) = rear + (front - rear) (1 + cos(2 pi (s2 - L2/2) / L2)) / 2
+
+so that the parametrization may be finer at the front and coarser at the rear (section 5.1).
+"""
 from __future__ import annotations
 
+import math
+
+import torch
 from pydantic import Field, model_validator
 
 from ..config import Config, Positive, field_error
@@ -15,6 +26,10 @@ class AreaLocalConfig(Config):
                                                 "[alpha, beta] sqrt(a0), pN/nm (a0 of the initial shape)")
     alpha: Positive = Field(description="lower bound of sqrt(a)/sqrt(a0), dimensionless, < 1")
     beta: Positive = Field(description="upper bound of sqrt(a)/sqrt(a0), dimensionless, > 1")
+    a0_front: Positive = Field(1.0, description="sqrt(a0) at the middle line s2 = L2/2 relative to the initial "
+                                                "area element, dimensionless (section 5.1: finer at the front)")
+    a0_rear: Positive = Field(1.0, description="sqrt(a0) at the rear lines s2 = 0, L2 relative to the initial "
+                                               "area element, dimensionless (coarser at the rear)")
 
     @model_validator(mode="after")
     def _bounds(self):
@@ -38,4 +53,13 @@ class AreaLocalEffect(Effect):
 
     def build(self, context):
         c = self.config
-        return {"area_local": AreaLocal.from_geometry(context.geometry, c.mu_area_local, c.alpha, c.beta)}
+        reference = context.geometry.area_element.detach()
+        if (c.a0_front, c.a0_rear) != (1.0, 1.0):
+            reference = reference * reference_profile(context.geometry.params[:, 1], context.membrane.grid.L2,
+                                                      c.a0_front, c.a0_rear)
+        return {"area_local": AreaLocal(c.mu_area_local, reference, c.alpha, c.beta)}
+
+
+def reference_profile(s2, L2: float, front: float, rear: float):
+    """m(s2) (N,): ``front`` at s2 = L2/2, ``rear`` at s2 = 0 and L2, a cosine between (module docstring)."""
+    return rear + (front - rear) * (1 + torch.cos(2 * math.pi * (s2 - L2 / 2) / L2)) / 2

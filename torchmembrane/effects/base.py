@@ -94,6 +94,10 @@ class Effect:
     #: False for a part of the format that parses but builds nothing yet (a scene using it is refused)
     implemented: ClassVar[bool] = True
 
+    @classmethod
+    def check_scene(cls, config: Config, scene) -> None:
+        """Checks of ``config`` against the rest of the scene (raise config.field_error); none by default."""
+
     def __init__(self, config: Config, context: BuildContext):
         self.config = config
         self.terms: dict[str, nn.Module] = self.build(context)
@@ -101,6 +105,10 @@ class Effect:
     def build(self, context: BuildContext) -> dict[str, nn.Module]:
         """The named energy terms of this effect."""
         raise NotImplementedError(f"effect {self.name!r} builds no terms")
+
+    def local_terms(self) -> list[nn.Module]:
+        """The terms that are per-point densities of D: all of them if ``local``, else none."""
+        return list(self.terms.values()) if self.local else []
 
     def start_solve(self, problem) -> None:
         """Called at the start of every quasistatic solve (a friction resets its reference here)."""

@@ -1,4 +1,4 @@
-"""Parts of the scene format that parse but build nothing yet (the lamellipodium of paper section 5)."""
+"""A table of named positive numbers: the format of parts that parse but build nothing yet."""
 from __future__ import annotations
 
 from typing import Any
@@ -6,7 +6,6 @@ from typing import Any
 from pydantic import ConfigDict, model_validator
 
 from ..config import Config, field_error
-from .base import Effect, register_effect
 
 
 class NumberTable(Config):
@@ -37,11 +36,3 @@ class NumberTable(Config):
     def to_dict(self) -> dict:
         return dict(self.model_extra)
 
-
-@register_effect
-class LeadingEdgeEffect(Effect):
-    """The lamellipodium's leading edge (paper section 5.1): the format only, until its issue builds it."""
-
-    name = "leading_edge"
-    Config = NumberTable
-    implemented = False

@@ -103,7 +103,7 @@ class QuasistaticProblem(nn.Module):
         self.counts = collections.Counter()  # evaluations of each term and of each input
         #: second derivatives (and curvatures) only when a term needs them
         self.second_order = any(getattr(t, "needs_second_derivatives", False) for t in self.energy.terms.values())
-        self._local = [t for e in self.effects if e.local for t in e.terms.values()]
+        self._local = [t for e in self.effects for t in e.local_terms()]
         self._contact = [t for e in self.effects if e.contact_local for t in e.terms.values()]
 
     @classmethod
@@ -205,6 +205,10 @@ class QuasistaticProblem(nn.Module):
             if self.frozen_boundary is None:
                 self.freeze()
             fields["frozen_boundary"] = self.frozen_boundary
+        lines = sorted(key for key in req if key.startswith("line@"))  # "line@c": the samples of s2 = c
+        if lines:
+            fields["extra"] = {key: self.membrane.line(float(key[5:]), self.points_per_cell) for key in lines}
+            self.counts["lines"] += len(lines)
         return EnergyInputs(geometry=geometry, **fields)
 
     def forward(self) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:

@@ -57,7 +57,7 @@ from pathlib import Path
 from typing import Annotated, Any, Optional
 
 import torch
-from pydantic import ConfigDict, Field, ValidationError, field_validator
+from pydantic import ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from ..config import Config, Integer, SceneError, choice, scene_error, unknown_key
 from ..effects import EFFECTS
@@ -184,6 +184,12 @@ class Scene(Config):
         if not value.strip():
             raise ValueError(f"must be a non-empty string, got {value!r}")
         return value
+
+    @model_validator(mode="after")
+    def _effects_fit_the_scene(self):
+        for name in self.effects.active:  # e.g. a leading-edge band that must fit in [0, L2]
+            EFFECTS[name].check_scene(self.effects[name], self)
+        return self
 
     # -------------------------------------------------------------- reading
     @classmethod

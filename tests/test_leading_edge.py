@@ -192,3 +192,52 @@ def test_the_local_area_reference_is_finer_at_the_front_and_coarser_at_the_rear(
     expected = 2.0 - 1.5 * (1 + torch.cos(2 * math.pi * (s2 - L2 / 2) / L2)) / 2
     assert torch.allclose(ratio, expected, rtol=1e-12)
     assert float(ratio.min()) < 0.52 and float(ratio.max()) > 1.95  # front and rear are both sampled
+
+
+def test_the_circular_hairpin_has_the_curvature_and_bending_of_a_half_circle():
+    """profile = "circular": kappa = pi/turn in the turn, tip and flats where they belong, and
+    2 int H^2 d sigma -> 2 L1 pi^2/(4 turn) as the grid is refined (the profile is only C^1)."""
+    from torchmembrane.energies import Bending
+    from torchmembrane.surfaces import Hairpin
+
+    hp = Hairpin(L1=200.0, flat=100.0, turn=250.0, profile="circular")
+    s2 = torch.tensor([50.0, 100.0 + 125.0, 400.0], dtype=torch.float64)
+    assert torch.allclose(hp.curvature(s2), torch.tensor([0.0, math.pi / 250.0, 0.0], dtype=torch.float64))
+    r = hp.fn(torch.zeros(3, dtype=torch.float64), torch.tensor([100.0, 225.0, 350.0], dtype=torch.float64))
+    radius = 250.0 / math.pi
+    assert torch.allclose(r[1] - (r[0] + r[2]) / 2, torch.tensor([0.0, radius, 0.0], dtype=torch.float64), atol=1e-9)
+    assert float(torch.linalg.vector_norm(r[0] - r[2])) == pytest.approx(2 * radius, rel=1e-12)
+    errors = []
+    for n2 in (25, 49):
+        mem = tm.Membrane.fit(hp.fn, 5, n2, hp.L1, hp.L2, rule="radon7", q=1)
+        with torch.no_grad():
+            errors.append(abs(float(Bending(1.0)(mem())) / (2 * hp.willmore) - 1))
+    assert errors[1] < 0.6 * errors[0] and errors[1] < 0.02, errors
+    with pytest.raises(ValueError, match="profile"):
+        Hairpin(profile="square")
+
+
+def test_the_scene_passes_the_hairpin_profile_and_the_newton_shift_on(monkeypatch):
+    from torchmembrane.optim.preconditioner import HessianApproximation
+
+    data = hairpin_scene().to_dict()
+    assert "profile" not in data["membrane"]["initial"] and "newton_shift" not in data["solver"]
+    data["membrane"]["initial"]["profile"] = "circular"
+    data["solver"]["newton_shift"] = 1e-7
+    scene = tm.Scene.from_dict(data)
+    assert tm.Scene.from_dict(scene.to_dict()) == scene
+    run = tm.build(scene)
+    with torch.no_grad():
+        geo = run.membrane()
+    tip = geo.params[:, 1].sub(run.membrane.grid.L2 / 2).abs() < 30
+    assert float(geo.k2[tip].mean()) == pytest.approx(math.pi / 200.0, rel=0.05)  # the smooth turn's tip: 2 pi/turn
+    shifts = []
+    original = HessianApproximation.factorize
+
+    def spy(self, *args, **kwargs):
+        shifts.append(kwargs.get("shift"))
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(HessianApproximation, "factorize", spy)
+    tm.Simulation(run, t_end=0.1).step()
+    assert shifts and set(shifts) == {1e-7}

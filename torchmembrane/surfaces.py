@@ -75,15 +75,22 @@ class Hairpin:
     """A lamellipodium-like hairpin r = (s1, y(s2), z(s2)), s2 the arc length.
 
     The profile runs in +y for ``flat`` nm, turns by pi towards -z with curvature
-    kappa(t) = (2 pi / turn) sin^2(pi t / turn), t = s2 - flat in [0, turn], and runs
-    back in -y for ``flat`` nm.  The cell is inside the hairpin, so the outward normal
-    r_1 x r_2 points away from it.  Exact:  int H^2 d sigma = L1 int kappa^2/4 dt
-    = L1 3 pi^2 / (8 turn), area = L1 L2.
+    kappa(t) = (2 pi / turn) sin^2(pi t / turn), t = s2 - flat in [0, turn] (``profile =
+    "smooth"``, C^2 where it meets the flat parts) or kappa = pi / turn (``"circular"``, a
+    half circle, C^1), and runs back in -y for ``flat`` nm.  The cell is inside the
+    hairpin, so the outward normal r_1 x r_2 points away from it.  Exact:  int H^2 d sigma
+    = L1 int kappa^2/4 dt = L1 3 pi^2 / (8 turn) (smooth), L1 pi^2 / (4 turn) (circular);
+    area = L1 L2.
     """
 
     L1: float = 400.0
     flat: float = 150.0
     turn: float = 300.0
+    profile: str = "smooth"
+
+    def __post_init__(self):
+        if self.profile not in ("smooth", "circular"):
+            raise ValueError(f'profile must be "smooth" or "circular", got {self.profile!r}')
 
     @property
     def L2(self) -> float:
@@ -92,11 +99,16 @@ class Hairpin:
     def angle(self, t: torch.Tensor) -> torch.Tensor:
         """Tangent angle theta(t) = int_0^t kappa for t in [0, turn]."""
         x = t / self.turn
+        if self.profile == "circular":
+            return math.pi * x
         return math.pi * x - 0.5 * torch.sin(2 * math.pi * x)
 
     def curvature(self, s2: torch.Tensor) -> torch.Tensor:
         """Profile curvature kappa(s2) (1/nm); the surface's k2 equals it, k1 = 0."""
         t = torch.clamp(s2 - self.flat, 0.0, self.turn)
+        if self.profile == "circular":
+            inside = (s2 >= self.flat) & (s2 <= self.flat + self.turn)
+            return torch.where(inside, torch.full_like(t, math.pi / self.turn), torch.zeros_like(t))
         return (2 * math.pi / self.turn) * torch.sin(math.pi * t / self.turn) ** 2
 
     def _turn_integrals(self, t: torch.Tensor, nodes: int = 48):
@@ -121,6 +133,8 @@ class Hairpin:
 
     @property
     def willmore(self) -> float:
+        if self.profile == "circular":
+            return self.L1 * math.pi**2 / (4 * self.turn)
         return self.L1 * 3 * math.pi**2 / (8 * self.turn)
 
     @property

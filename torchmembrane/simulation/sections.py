@@ -19,6 +19,7 @@ from ..geometry.quadrature import RULES
 SHAPES = ("flat", "hairpin")
 MOTIONS = ("fixed", "piecewise_velocity")
 FILAMENT_PROCESSES = ("polymerization", "branching", "capping", "untethering")
+HAIRPIN_PROFILES = ("smooth", "circular")  # surfaces.Hairpin.profile
 REPARAMETRIZE_TARGETS = ("metric", "area")  # simulation.remesh.TARGETS
 
 
@@ -37,8 +38,11 @@ class InitialShape(Config):
     turn: Optional[Positive] = Field(None, description="arc length of the U-turn, nm (L2 = 2 flat + turn)")
     tip_y: Optional[Number] = Field(None, description="y of the foremost point (the middle of the turn), nm; the "
                                                       "z range is centred at z = 0")
+    profile: Optional[choice(*HAIRPIN_PROFILES)] = Field(None, description=(
+        'the curvature of the U-turn: "smooth" (unset), (2 pi/turn) sin^2(pi t/turn), which is zero where it meets '
+        'the flat parts, or "circular", the constant pi/turn of a half circle'))
 
-    KEYS: ClassVar[dict] = {"flat": ("shape", "L2"), "hairpin": ("shape", "flat", "turn", "tip_y")}
+    KEYS: ClassVar[dict] = {"flat": ("shape", "L2"), "hairpin": ("shape", "flat", "turn", "tip_y", "profile")}
     REQUIRED: ClassVar[dict] = {"flat": ("L2",), "hairpin": ("flat", "turn")}
 
     @classmethod
@@ -59,7 +63,10 @@ class InitialShape(Config):
         return self
 
     def to_dict(self) -> dict:
-        return {k: getattr(self, k) for k in self.KEYS[self.shape]}
+        out = {k: getattr(self, k) for k in self.KEYS[self.shape]}
+        if out.get("profile", "") is None:  # unset: the smooth turn (and the scene hash of before)
+            del out["profile"]
+        return out
 
     @property
     def parameter_length(self) -> float:
@@ -74,7 +81,7 @@ class InitialShape(Config):
             return flat
         from ..surfaces import Hairpin
 
-        hairpin = Hairpin(L1=float(x_max), flat=self.flat, turn=self.turn)
+        hairpin = Hairpin(L1=float(x_max), flat=self.flat, turn=self.turn, profile=self.profile or "smooth")
         ends = hairpin.fn(torch.zeros(2, dtype=torch.float64),
                           torch.tensor([self.flat + self.turn / 2, hairpin.L2], dtype=torch.float64))
         # the foremost point is the middle of the turn; z runs from 0 down to -depth
@@ -251,6 +258,10 @@ class SolverConfig(Config):
     method: choice("lbfgs", "newton") = Field("lbfgs", description=(
         '"newton": one Newton step with the exact sparse Hessian per outer iteration; "lbfgs": inner '
         "preconditioned L-BFGS minimizations to the tolerance (simulation.solver)"))
+    newton_shift: Optional[Positive] = Field(None, description=(
+        "the Newton step's least Levenberg shift, relative to the Hessian's mean diagonal; unset: 1e-3 "
+        "(simulation.solver.NEWTON_SHIFT).  Lower it where stiff penalties inflate the mean diagonal, so that "
+        "soft modes are not over-damped (the lamellipodium: 1e-6)"))
     max_iter: Count = Field(200, description="L-BFGS iterations per outer iteration")
     grad_tol: Positive = Field(1e-6, description="dimensionless: converged when the largest gradient component "
                                                  "|dE/dX| is below grad_tol times the scene's force scale (the "

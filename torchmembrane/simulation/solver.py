@@ -182,8 +182,8 @@ def solve(problem: QuasistaticProblem, optimizer, config: SolverConfig, coordina
         if config.method == "newton":
             # a new Hessian every step: keeping one while |g| fell (a chord step) took more steps than it
             # saved, on the section 4 scene (docs/model.md)
-            hessian = problem.exact_hessian(coords.directions(), coords.reduction()).factorize(params,
-                                                                                                shift=NEWTON_SHIFT)
+            shift = NEWTON_SHIFT if config.newton_shift is None else config.newton_shift
+            hessian = problem.exact_hessian(coords.directions(), coords.reduction()).factorize(params, shift=shift)
             step = _newton_step(hessian, coords, closure, float(total))
             out.outer_iterations += 1
             out.iterations += step.iterations

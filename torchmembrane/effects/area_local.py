@@ -10,6 +10,7 @@ so that the parametrization may be finer at the front and coarser at the rear (s
 from __future__ import annotations
 
 import math
+from typing import Optional
 
 import torch
 from pydantic import Field, model_validator
@@ -26,10 +27,12 @@ class AreaLocalConfig(Config):
                                                 "[alpha, beta] sqrt(a0), pN/nm (a0 of the initial shape)")
     alpha: Positive = Field(description="lower bound of sqrt(a)/sqrt(a0), dimensionless, < 1")
     beta: Positive = Field(description="upper bound of sqrt(a)/sqrt(a0), dimensionless, > 1")
-    a0_front: Positive = Field(1.0, description="sqrt(a0) at the middle line s2 = L2/2 relative to the initial "
-                                                "area element, dimensionless (section 5.1: finer at the front)")
-    a0_rear: Positive = Field(1.0, description="sqrt(a0) at the rear lines s2 = 0, L2 relative to the initial "
-                                               "area element, dimensionless (coarser at the rear)")
+    a0_front: Optional[Positive] = Field(None, description="sqrt(a0) at the middle line s2 = L2/2 relative to the "
+                                                           "initial area element, dimensionless (section 5.1: finer "
+                                                           "at the front); unset: 1")
+    a0_rear: Optional[Positive] = Field(None, description="sqrt(a0) at the rear lines s2 = 0, L2 relative to the "
+                                                          "initial area element, dimensionless (coarser at the rear); "
+                                                          "unset: 1")
 
     @model_validator(mode="after")
     def _bounds(self):
@@ -54,9 +57,10 @@ class AreaLocalEffect(Effect):
     def build(self, context):
         c = self.config
         reference = context.geometry.area_element.detach()
-        if (c.a0_front, c.a0_rear) != (1.0, 1.0):
+        front, rear = c.a0_front or 1.0, c.a0_rear or 1.0
+        if (front, rear) != (1.0, 1.0):  # unset: the initial area element itself, as before
             reference = reference * reference_profile(context.geometry.params[:, 1], context.membrane.grid.L2,
-                                                      c.a0_front, c.a0_rear)
+                                                      front, rear)
         return {"area_local": AreaLocal(c.mu_area_local, reference, c.alpha, c.beta)}
 
 

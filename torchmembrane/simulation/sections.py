@@ -38,9 +38,9 @@ class InitialShape(Config):
     turn: Optional[Positive] = Field(None, description="arc length of the U-turn, nm (L2 = 2 flat + turn)")
     tip_y: Optional[Number] = Field(None, description="y of the foremost point (the middle of the turn), nm; the "
                                                       "z range is centred at z = 0")
-    profile: Optional[choice(*HAIRPIN_PROFILES)] = Field(None, description=(
-        'the curvature of the U-turn: "smooth" (unset), (2 pi/turn) sin^2(pi t/turn), which is zero where it meets '
-        'the flat parts, or "circular", the constant pi/turn of a half circle'))
+    profile: choice(*HAIRPIN_PROFILES) = Field("smooth", description=(
+        'the curvature of the U-turn: "smooth", (2 pi/turn) sin^2(pi t/turn), which is zero where it meets the flat '
+        'parts, or "circular", the constant pi/turn of a half circle'))
 
     KEYS: ClassVar[dict] = {"flat": ("shape", "L2"), "hairpin": ("shape", "flat", "turn", "tip_y", "profile")}
     REQUIRED: ClassVar[dict] = {"flat": ("L2",), "hairpin": ("flat", "turn")}
@@ -64,7 +64,7 @@ class InitialShape(Config):
 
     def to_dict(self) -> dict:
         out = {k: getattr(self, k) for k in self.KEYS[self.shape]}
-        if out.get("profile", "") is None:  # unset: the smooth turn (and the scene hash of before)
+        if out.get("profile") == "smooth":  # the default is left out: scenes from before keep their hash
             del out["profile"]
         return out
 
@@ -81,7 +81,7 @@ class InitialShape(Config):
             return flat
         from ..surfaces import Hairpin
 
-        hairpin = Hairpin(L1=float(x_max), flat=self.flat, turn=self.turn, profile=self.profile or "smooth")
+        hairpin = Hairpin(L1=float(x_max), flat=self.flat, turn=self.turn, profile=self.profile)
         ends = hairpin.fn(torch.zeros(2, dtype=torch.float64),
                           torch.tensor([self.flat + self.turn / 2, hairpin.L2], dtype=torch.float64))
         # the foremost point is the middle of the turn; z runs from 0 down to -depth

@@ -1,0 +1,19 @@
+"""Actin filaments (paper section 5.2): tensor buffers and their stochastic step.
+
+    Filaments          the buffers (ends, directions, status, ids, parents, birth)
+    TETHERED, UNTETHERED, CAPPED   the status values
+    ActinConfig        rates, forces and rules, with their sources
+    rate laws          polymerization_rate, branching_rate, tethered_density, event_probability,
+                       substeps_needed, branch_directions
+    angles             mean_azimuth (paper eq. 9), orientation_angles
+"""
+from .config import ActinConfig
+from .rates import (branch_directions, branching_rate, event_probability, polymerization_rate, substeps_needed,
+                    tethered_density)
+from .state import CAPPED, TETHERED, UNTETHERED, Filaments, mean_azimuth, orientation_angles
+
+__all__ = [
+    "ActinConfig", "CAPPED", "Filaments", "TETHERED", "UNTETHERED", "branch_directions",
+    "branching_rate", "event_probability", "mean_azimuth", "orientation_angles",
+    "polymerization_rate", "substeps_needed", "tethered_density",
+]

@@ -12,10 +12,11 @@ import re
 
 import pytest
 import torch
+from torch.overrides import TorchFunctionMode
 
 from torchmembrane.config import SceneError
 from torchmembrane.filaments import (CAPPED, TETHERED, UNTETHERED, ActinConfig, Filaments, branch_directions,
-                                     event_probability, mean_azimuth, orientation_angles,
+                                     event_probability, filament_step, mean_azimuth, orientation_angles,
                                      polymerization_rate, substeps_needed, tethered_density)
 
 X_MAX, BAND = 1000.0, 300.0
@@ -38,6 +39,35 @@ def make(n: int, status=UNTETHERED, direction=Y, *, x=None, dtype=torch.float64,
     return Filaments(ends, directions, status, **kwargs)
 
 
+def contact(fil: Filaments, force=0.0, distance=0.0, in_band=True, normal=Y) -> dict:
+    """Per-filament membrane inputs, each a scalar for all or a tensor (F,)."""
+    like, n = fil.ends, len(fil)
+
+    def rows(value, dtype=like.dtype):
+        return torch.as_tensor(value, dtype=dtype, device=like.device).expand(n).clone()
+
+    return {"forces": rows(force), "distances": rows(distance), "in_band": rows(in_band, torch.bool),
+            "normals": torch.as_tensor(normal, dtype=like.dtype, device=like.device).expand(n, 3).clone()}
+
+
+def step(fil: Filaments, config: ActinConfig, *, seed=0, generator=None, dt=0.1, t=0.0, **membrane):
+    generator = generator or torch.Generator(device=fil.ends.device).manual_seed(seed)
+    return filament_step(fil, **contact(fil, **membrane), dt=dt, t=t, config=config, x_max=X_MAX,
+                         generator=generator, band_width=BAND)
+
+
+def plane_membrane(fil: Filaments) -> dict:
+    """A flat membrane y = 100 nm (outward normal +y) with the band |z| < 50 nm, as the lead's would give.
+
+    d = 100 - y; an end beyond it pushes with 1 pN/nm, a tethered one inside is pulled with 2 pN/nm.
+    """
+    d = 100.0 - fil.ends[:, 1]
+    force = torch.where(fil.tethered, -2.0 * d.clamp_min(0), (-d).clamp_min(0))
+    normals = torch.zeros_like(fil.ends)
+    normals[:, 1] = 1
+    return {"forces": force, "normals": normals, "distances": d, "in_band": fil.ends[:, 2].abs() < 50}
+
+
 def network(n: int, seed: int = 0, dtype=torch.float64, device="cpu") -> Filaments:
     """n filaments of random status and direction near the plane membrane."""
     g = torch.Generator().manual_seed(seed)
@@ -46,6 +76,11 @@ def network(n: int, seed: int = 0, dtype=torch.float64, device="cpu") -> Filamen
     directions = torch.randn(n, 3, generator=g, dtype=torch.float64)
     status = torch.randint(0, 3, (n,), generator=g)
     return Filaments(ends, directions, status, dtype=dtype, device=device)
+
+
+def plane_step(fil: Filaments, config: ActinConfig, generator, t=0.0, dt=0.1):
+    return filament_step(fil, **plane_membrane(fil), dt=dt, t=t, config=config, x_max=X_MAX, generator=generator,
+                         band_width=BAND)
 
 
 def assert_binomial(count: int, n: int, p: float) -> None:
@@ -233,6 +268,268 @@ def test_orientation_angles_from_plus_y():
     assert math.isnan(float(angles[6]))
 
 
+# ---------------------------------------------------------------------- polymerization
+def test_polymerization_is_the_euler_step_with_its_force_dependence():
+    config = quiet()
+    fil = make(4)
+    start = fil.ends.clone()
+    force = torch.tensor([0.0, config.f_stall, 0.5, -1.0], dtype=torch.float64)
+    total = sum(step(fil, config, force=force, in_band=False, t=0.1 * k).polymerized for k in range(5))
+    k_p = polymerization_rate(force, torch.full_like(force, config.monomer_length), config.k_p_max, config.gamma,
+                              config.f_stall, config.kT)
+    grown = fil.ends - start
+    assert torch.allclose(grown[:, 1], 5 * k_p * config.monomer_length * 0.1, rtol=1e-13, atol=0)
+    assert float(grown[:, [0, 2]].abs().max()) == 0
+    assert grown[0, 1] / (config.k_p_max * config.monomer_length * 0.5) == pytest.approx(0.9707, abs=1e-4)
+    assert grown[1, 1] / (config.k_p_max * config.monomer_length * 0.5) == pytest.approx(0.0293, abs=1e-4)
+    assert total == pytest.approx(float(grown[:, 1].sum()), rel=1e-13)
+
+
+def test_polymerization_does_not_depend_on_the_substeps():
+    force = torch.tensor([0.0, 0.4, 2.0])
+    many, one = make(3), make(3)
+    counts = step(many, quiet(k_tether=50.0), in_band=False, force=force)  # k_tether sets 50 sub-steps
+    assert counts.substeps == 50 and step(one, quiet(), in_band=False, force=force).substeps == 1
+    assert torch.allclose(many.ends, one.ends, rtol=1e-13, atol=0)
+
+
+# ---------------------------------------------------------------------- random events: counts against rates
+def test_branching_count_matches_its_rate():
+    n, k, dt = 20000, 5.0, 0.1  # k dt = 0.5 in one sub-step (substep_limit 10)
+    fil = make(n)
+    counts = step(fil, quiet(k_br_max=k, substep_limit=10.0), dt=dt, in_band=False)
+    assert counts.substeps == 1 and counts.branched == len(fil) - n
+    mothers = torch.unique(fil.parents[n:]).numel()
+    assert_binomial(mothers, n, 1 - math.exp(-k * dt))  # P(at least one branch) = 1 - exp(-k dt)
+    assert_poisson(counts.branched, n * k * dt)  # and the number of branches is Poisson(k dt)
+
+
+def test_branching_rate_falls_with_the_tethered_density():
+    x = torch.cat([torch.arange(100) * 10.0, torch.arange(100) * 10.0 + 5]).double()
+    status = torch.tensor([TETHERED] * 100 + [UNTETHERED] * 100)
+    trials, mothers = 0, 0
+    for seed in range(40):
+        fil = make(200, status, x=x)
+        step(fil, quiet(k_br_max=10.0, n_ref=10.0, density_window=100.0, substep_limit=10.0), seed=seed,
+             distance=50.0)
+        trials += 100
+        mothers += torch.unique(fil.parents[200:]).numel()
+    # rho L / n_ref = (10 / 100 nm)(300 nm)/10 = 3: k_br = 10 / 4 s^-1
+    assert_binomial(mothers, trials, 1 - math.exp(-2.5 * 0.1))
+
+
+@pytest.mark.parametrize("limit", [10.0, 0.1])
+@pytest.mark.parametrize("p_dt", [0.5, 3.0])
+def test_capping_probability_exact_with_and_without_substeps(limit, p_dt):
+    n = 20000
+    fil = make(n)
+    counts = step(fil, quiet(p_cap=p_dt / 0.1, substep_limit=limit), in_band=False)
+    assert counts.substeps == max(1, round(p_dt / limit))
+    assert counts.capped == int(fil.capped.sum())
+    assert_binomial(counts.capped, n, 1 - math.exp(-p_dt))
+
+
+@pytest.mark.parametrize("limit", [10.0, 0.1])
+def test_tethering_probability_exact_with_and_without_substeps(limit):
+    n = 20000
+    fil = make(n)
+    counts = step(fil, quiet(k_tether=20.0, k_p_max=0.0, substep_limit=limit))
+    assert counts.tethered == int(fil.tethered.sum())
+    assert_binomial(counts.tethered, n, 1 - math.exp(-2.0))
+
+
+@pytest.mark.parametrize("limit", [10.0, 0.1])
+def test_tethering_and_capping_compete_exactly(limit):
+    """An end that may tether (k_t) or be capped (p) tethers with probability k_t/(k_t + p) (1 - e^(-(k_t + p) dt))."""
+    n, k_t, p, dt = 20000, 10.0, 5.0, 0.3
+    fil = make(n)
+    counts = step(fil, quiet(k_tether=k_t, p_cap=p, k_p_max=0.0, substep_limit=limit), dt=dt)
+    any_event = 1 - math.exp(-(k_t + p) * dt)
+    assert_binomial(counts.tethered, n, k_t / (k_t + p) * any_event)
+    assert_binomial(counts.capped, n, p / (k_t + p) * any_event)
+
+
+def test_branch_angle_in_the_step_is_exact():
+    fil = make(500, direction=(0.3, 0.9, -0.2))
+    step(fil, quiet(k_br_max=5.0, branch_angle=74.5))
+    daughters = fil.parents >= 0
+    mothers = fil.directions[fil.parents[daughters]]  # initial ids are row indices
+    assert int(daughters.sum()) > 100
+    assert torch.allclose(angle_between(mothers, fil.directions[daughters]),
+                          torch.full((int(daughters.sum()),), math.radians(74.5), dtype=torch.float64), atol=1e-12)
+
+
+# ---------------------------------------------------------------------- every state transition
+def test_tethered_becomes_untethered_by_force():
+    config = quiet()
+    fil = make(3, TETHERED)
+    force = torch.tensor([-(config.f_max + 0.01), -(config.f_max - 0.01), 1.0], dtype=torch.float64)
+    counts = step(fil, config, force=force)
+    assert fil.status.tolist() == [UNTETHERED, TETHERED, TETHERED]
+    assert (counts.untethered_force, counts.untethered_band) == (1, 0)
+    assert counts.events[0].kind == "untether" and counts.events[0].data == {"count": 1, "force": 1, "band": 0,
+                                                                             "ids": [0]}
+
+
+def test_tethered_becomes_untethered_out_of_the_band():
+    fil = make(3, TETHERED)
+    counts = step(fil, quiet(), in_band=torch.tensor([False, True, False]))
+    assert fil.status.tolist() == [UNTETHERED, TETHERED, UNTETHERED]
+    assert (counts.untethered_force, counts.untethered_band) == (0, 2)
+
+
+def test_a_broken_tether_does_not_reform_in_its_substep_and_stops_pulling():
+    config = quiet(k_tether=1e3, substep_limit=1e3, k_p_max=0.0)  # tethering is certain, one sub-step of 0.1 s
+    fil = make(1, TETHERED)
+    step(fil, config, force=-(config.f_max + 1))
+    assert fil.status.tolist() == [UNTETHERED]
+    fil = make(1, TETHERED)
+    three = quiet(k_tether=1e3, substep_limit=100.0 / 3, k_p_max=0.0)
+    counts = step(fil, three, force=-(config.f_max + 1))
+    assert counts.substeps == 3 and (counts.untethered_force, counts.tethered) == (1, 1)
+    assert fil.status.tolist() == [TETHERED]  # re-tethered in sub-step 2, not broken again by the old pull in 3
+
+
+def test_untethered_becomes_tethered_only_in_the_band_and_near():
+    fil = make(4)
+    step(fil, quiet(k_tether=1e3, substep_limit=1e3, k_p_max=0.0),
+         in_band=torch.tensor([True, True, False, True]),
+         distance=torch.tensor([0.0, -2.7, 0.0, 2.71], dtype=torch.float64))
+    assert fil.status.tolist() == [TETHERED, TETHERED, UNTETHERED, UNTETHERED]
+
+
+@pytest.mark.parametrize("direction,expected", [(Y, 1 - math.exp(-2.0)), ((0.0, -1.0, 0.0), 0.0)])
+def test_tethering_sees_the_distance_follow_the_growing_end(direction, expected):
+    """d = 3.7 nm > capture (2.7 nm); growing 3.14 nm a sub-step along n, the end passes |d| <= 2.7 twice."""
+    n = 2000
+    fil = make(n, direction=direction)
+    counts = step(fil, quiet(k_tether=100.0, substep_limit=1.0), distance=3.7, dt=0.1)
+    assert counts.substeps == 10
+    if expected:
+        assert_binomial(counts.tethered, n, expected)
+    else:
+        assert counts.tethered == 0
+
+
+def test_untethered_becomes_capped_and_capped_stays_capped_without_growing():
+    fil = make(2, torch.tensor([UNTETHERED, CAPPED]))
+    step(fil, quiet(p_cap=1e3, substep_limit=1e3), in_band=False)
+    assert fil.status.tolist() == [CAPPED, CAPPED]
+    capped = fil.ends.clone()
+    counts = step(fil, ActinConfig(k_br_max=50.0, p_cap=50.0, k_tether=50.0), distance=0.0)
+    assert torch.equal(fil.ends, capped) and fil.status.tolist() == [CAPPED, CAPPED] and len(fil) == 2
+    assert counts.polymerized == 0 and counts.events == []
+
+
+def test_tethered_neither_branches_nor_caps_but_grows():
+    fil = make(50, TETHERED)
+    start = fil.ends.clone()
+    counts = step(fil, ActinConfig(k_br_max=50.0, p_cap=50.0), distance=0.0)
+    assert fil.tethered.all() and len(fil) == 50 and counts.branched == counts.capped == 0
+    assert bool((fil.ends[:, 1] > start[:, 1]).all())
+
+
+# ---------------------------------------------------------------------- the seam
+def test_a_branch_across_the_seam_wraps_and_keeps_ids_and_parents():
+    x = torch.tensor([X_MAX - 0.1, 500.0], dtype=torch.float64)
+    fil = make(2, direction=(1.0, 0.0, 0.0), x=x, ids=[41, 7])
+    config = quiet(k_br_max=500.0, substep_limit=100.0)  # one sub-step of 0.01 s, k h = 5 branches on average
+    counts = step(fil, config, dt=0.01, t=3.0)
+    grown = 0.5 * config.k_p_max * config.monomer_length * 0.01  # n . f = 0: k_p = k_p,max / 2; 1.62 nm
+    new = slice(2, len(fil))
+    assert counts.branched == len(fil) - 2 > 0 and counts.polymerized == pytest.approx(2 * grown, rel=1e-13)
+    assert float(fil.ends[0, 0]) == pytest.approx(grown - 0.1, abs=1e-9)  # over the seam, wrapped
+    mothers = fil.parents[new]
+    assert set(mothers.tolist()) <= {41, 7} and 41 in mothers.tolist()
+    assert fil.ids[new].tolist() == list(range(42, 42 + counts.branched))
+    at_seam = mothers == 41
+    assert torch.equal(fil.ends[new][at_seam], fil.ends[0].expand(int(at_seam.sum()), 3))
+    assert torch.equal(fil.birth[new], torch.full((counts.branched,), 3.0 + 0.01, dtype=torch.float64))
+    for k in range(2):
+        step(fil, config, dt=0.01, t=3.01 + 0.01 * k, seed=k + 1)
+    x = fil.ends[:, 0]
+    assert bool(((x >= 0) & (x < X_MAX)).all()) and torch.unique(fil.ids).numel() == len(fil)
+    assert bool(torch.isin(fil.parents[2:], fil.ids).all())
+
+
+# ---------------------------------------------------------------------- repeatability
+def run_network(fil: Filaments, generator, steps: int, t0: float = 0.0) -> list:
+    return [plane_step(fil, ActinConfig(k_br_max=2.0, p_cap=1.0), generator, t=t0 + 0.1 * k) for k in range(steps)]
+
+
+def test_a_seed_repeats_the_steps_bitwise():
+    runs = []
+    for _ in range(2):
+        fil = network(200, seed=2)
+        counts = run_network(fil, torch.Generator().manual_seed(9), 12)
+        runs.append((fil.state(), counts))
+    (a, counts_a), (b, counts_b) = runs
+    assert counts_a == counts_b
+    assert all(torch.equal(a[name], b[name]) for name in a)
+    kinds = {e.kind for c in counts_a for e in c.events}
+    assert kinds == {"tether", "untether", "cap", "branch"}  # every event happened
+
+
+def test_state_and_generator_round_trip_repeat_the_run():
+    fil, g = network(200, seed=3), torch.Generator().manual_seed(4)
+    run_network(fil, g, 5)
+    saved, g_state = fil.state(), g.get_state()
+    straight = run_network(fil, g, 5, t0=0.5)
+    resumed, g2 = make(1), torch.Generator()
+    resumed.load_state(saved)
+    g2.set_state(g_state)
+    assert run_network(resumed, g2, 5, t0=0.5) == straight
+    assert all(torch.equal(value, resumed.state()[name]) for name, value in fil.state().items())
+
+
+# ---------------------------------------------------------------------- dtype, device, size
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_step_follows_dtype_and_device(device, dtype):
+    fil = network(300, dtype=dtype, device=device)
+    counts = run_network(fil, torch.Generator(device=device).manual_seed(1), 3)
+    assert sum(c.branched for c in counts) > 0
+    for name in ("ends", "directions", "birth"):
+        assert getattr(fil, name).dtype == dtype and getattr(fil, name).device.type == device
+    assert fil.status.dtype == torch.int8 and fil.ids.device.type == device
+    assert bool(torch.isfinite(fil.ends).all())
+    norms = torch.linalg.vector_norm(fil.directions, dim=-1)
+    assert torch.allclose(norms, torch.ones_like(norms), atol=1e-6)
+
+
+def test_float32_grows_as_float64():
+    lengths = []
+    for dtype in (torch.float32, torch.float64):
+        fil = make(3, dtype=dtype)
+        step(fil, quiet(), force=torch.tensor([0.0, 0.7, 1.5]), in_band=False)
+        lengths.append(fil.ends[:, 1].double())
+    assert torch.allclose(lengths[0], lengths[1], rtol=1e-6)
+
+
+class CountCalls(TorchFunctionMode):
+    """Counts the torch functions and tensor methods called inside it."""
+
+    def __init__(self):
+        super().__init__()
+        self.calls = 0
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        self.calls += 1
+        return func(*args, **(kwargs or {}))
+
+
+def test_ten_thousand_filaments_take_a_vectorized_step():
+    calls = {}
+    for n in (100, 10000):
+        fil = network(n, seed=6)
+        with CountCalls() as counter:
+            counts = plane_step(fil, ActinConfig(k_br_max=2.0), torch.Generator().manual_seed(0))
+        calls[n] = counter.calls
+        assert counts.substeps == 10 and len(fil) == n + counts.branched
+    assert counts.branched > 0 and counts.capped > 0 and counts.tethered > 0
+    assert calls[10000] < 1.5 * calls[100]  # a loop over filaments would call torch 100 times more
+
+
 # ---------------------------------------------------------------------- bad input
 @pytest.mark.parametrize("field,value", [("p_cap", -1.0), ("k_br_max", math.nan), ("k_tether", math.inf),
                                          ("k_p_max", -120.0), ("f_max", -2.0), ("f_stall", math.inf),
@@ -278,3 +575,20 @@ def test_config_refuses_unknown_keys_and_is_frozen():
 def test_bad_filaments_name_the_field(kwargs, message):
     with pytest.raises(ValueError, match=message):
         Filaments(**kwargs)
+
+
+@pytest.mark.parametrize("change,message", [
+    ({"forces": torch.zeros(2)}, r"forces must have shape \(3,\)"),
+    ({"distances": torch.tensor([0.0, math.nan, 0.0])}, "distances contains NaN"),
+    ({"normals": torch.zeros(3, 2)}, r"normals must have shape \(3, 3\)"),
+    ({"in_band": torch.ones(3)}, "in_band must be a bool mask"),
+    ({"dt": -0.1}, "dt must be >= 0"),
+    ({"x_max": 0.0}, "x_max must be > 0"),
+    ({"band_width": math.inf}, "band_width must be finite"),
+])
+def test_bad_step_input_names_the_argument(change, message):
+    fil = make(3)
+    args = {**contact(fil), "dt": 0.1, "t": 0.0, "config": ActinConfig(), "x_max": X_MAX,
+            "generator": torch.Generator().manual_seed(0), "band_width": BAND, **change}
+    with pytest.raises((ValueError, TypeError), match=message):
+        filament_step(fil, **args)

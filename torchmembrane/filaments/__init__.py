@@ -8,6 +8,8 @@
     rate laws          polymerization_rate, branching_rate, tethered_density, event_probability,
                        substeps_needed, branch_directions
     angles             mean_azimuth (paper eq. 9), orientation_angles
+
+The choices and defaults are recorded in docs/filaments.md.
 """
 from .config import ActinConfig
 from .rates import (branch_directions, branching_rate, event_probability, polymerization_rate, substeps_needed,

@@ -28,7 +28,6 @@ from pydantic.fields import FieldInfo
 
 from torchmembrane.config import Config, scene_error
 from torchmembrane.effects import EFFECTS
-from torchmembrane.effects.planned import NumberTable
 from torchmembrane.simulation.scene import Effects, Scene
 from torchmembrane.simulation.sections import (FilamentsConfig, InitialShape, MembraneConfig, Motion, ObstacleConfig,
                                                OutputConfig, SolverConfig, TimeConfig)
@@ -117,8 +116,6 @@ def type_words(annotation, metadata=(), plural: bool = False) -> str:
     if typing.get_origin(base) is tuple:
         items = type_words(typing.get_args(base)[0], plural=True)
         return f"lists of {items}" if plural else f"list of {items}"
-    if isinstance(base, type) and issubclass(base, NumberTable):
-        return "tables of numbers > 0" if plural else "table of numbers > 0"
     if isinstance(base, type) and issubclass(base, BaseModel):
         return "tables" if plural else "table"
     if base is Effects:
@@ -378,10 +375,10 @@ def render() -> str:
                table(SolverConfig)]
     blocks += ["## `[output]`", f"{_status('output')} What `torchmembrane run` writes into its run folder.",
                table(OutputConfig)]
-    blocks += ["## `[filaments.*]`",
-               f"{_status('filaments')} The filament processes, one table each (`[filaments.polymerization]`, "
-               "...): the format only, read and validated, but building a scene with them (`torchmembrane run`, "
-               "`describe`) stops with NotImplementedError until they are implemented.",
+    blocks += ["## `[filaments]`",
+               f"{_status('filaments')} Actin filaments (paper section 5.2): the rates, forces and rules of their "
+               "stochastic step and the filaments at t = 0, whose barbed ends are the obstacles (a scene with "
+               "`[filaments]` has no `[[obstacles]]`).  Sources and reasons: docs/filaments.md.",
                table(FilamentsConfig)]
     return "\n\n".join(blocks) + "\n"
 

@@ -304,6 +304,17 @@ def test_branching_count_matches_its_rate():
     assert_poisson(counts.branched, n * k * dt)  # and the number of branches is Poisson(k dt)
 
 
+def test_only_ends_near_the_membrane_branch_with_a_branch_distance():
+    n, k, dt = 20000, 5.0, 0.1
+    fil = make(n)
+    distance = torch.where(torch.arange(n) % 2 == 0, 3.0, 30.0).double()  # every other end far inside
+    config = quiet(k_br_max=k, substep_limit=10.0, branch_distance=10.0, k_p_max=0.0)  # no growth: d stays
+    step(fil, config, dt=dt, in_band=False, distance=distance)
+    mothers = torch.unique(fil.parents[n:])
+    assert bool((mothers % 2 == 0).all())  # ids are 0 .. n - 1: no far end branched
+    assert_binomial(mothers.numel(), n // 2, 1 - math.exp(-k * dt))
+
+
 def test_branching_rate_falls_with_the_tethered_density():
     x = torch.cat([torch.arange(100) * 10.0, torch.arange(100) * 10.0 + 5]).double()
     status = torch.tensor([TETHERED] * 100 + [UNTETHERED] * 100)

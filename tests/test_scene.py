@@ -163,13 +163,11 @@ def test_dict_round_trip():
                    "fixed_point_tol": 1e-2, "coordinates": "normal", "reparametrize": True,
                    "reparametrize_target": "area", "reparametrize_iter": 50, "reparametrize_fidelity": 1e3},
         "output": {"checkpoint_every": 1, "mesh_every": 2, "tensorboard": False, "figures": False},
-        "filaments": {"polymerization": {"k_max": 50.0}, "capping": {"p_cap": 0.1}},
     }
     scene = Scene.from_dict(data)
     assert scene.to_dict() == data
     assert Scene.from_dict(json.loads(json.dumps(scene.to_dict()))) == scene
     assert scene.effects.leading_edge.width == 20.0
-    assert scene.filaments.active == ("polymerization", "capping")
 
 
 def test_defaults_are_filled_in_and_stable():
@@ -317,7 +315,7 @@ def test_non_positive_moduli_are_refused(tmp_path, key, value, field):
     ("[effects.tangential]\nmu_tan = 0.0", "effects.tangential.mu_tan"),
     ("[effects.area_local]\nmu_area_local = 0.0\nalpha = 0.5\nbeta = 2.0", "effects.area_local.mu_area_local"),
     ("[effects.leading_edge]\nwidth = 0.0\nkappa_bar = 0.01", "effects.leading_edge.width"),
-    ("[filaments.capping]\np_cap = -0.1", "filaments.capping.p_cap"),
+    ("[filaments]\ncount = 10\nf_stall = -0.1", "filaments.f_stall"),
 ])
 def test_non_positive_moduli_of_the_other_sections_are_refused(tmp_path, section, value):
     text = _replace("[effects.rear]", section + "\n\n[effects.rear]")
@@ -437,16 +435,3 @@ def test_reparametrize_settings_reach_the_reparametrizer():
                           reparametrize_iter=7, reparametrize_fidelity=250.0)
     rp = build(Scene.from_dict(data)).reparametrizer
     assert (rp.target, rp.max_iter, rp.fidelity) == ("area", 7, 250.0)
-
-
-def test_unimplemented_sections_parse_but_are_not_supported(tmp_path):
-    path = tmp_path / "le.toml"
-    path.write_text(BASE + "\n[filaments.polymerization]\nk_max = 50.0\n[filaments.branching]\nk_br_max = 1.0\n")
-    scene = load_scene(path)
-    assert scene.filaments.active == ("polymerization", "branching")
-    with pytest.raises(NotImplementedError, match=r"^filaments is not implemented yet"):
-        scene.check_supported()
-
-    path.write_text(BASE + "\n[filaments.nucleation]\nrate = 1.0\n")
-    with pytest.raises(SceneError, match=r"filaments\.nucleation: unknown key"):
-        load_scene(path)

@@ -14,7 +14,6 @@ import pytest
 from pydantic import BaseModel
 
 from torchmembrane.config import Config, SceneError
-from torchmembrane.effects.planned import NumberTable
 from torchmembrane.geometry.quadrature import RULES
 from torchmembrane.simulation.scene import DTYPES, Effects, Scene
 from torchmembrane.simulation.sections import (FilamentsConfig, InitialShape, MembraneConfig, Motion, ObstacleConfig,
@@ -63,7 +62,7 @@ def sections(docs) -> dict[type[BaseModel], list[str]]:
     """The headings of the section(s) that document each model (one per variant for a model with variants)."""
     out = {Scene: ["## Top-level keys"], MembraneConfig: ["## `[membrane]`"], ObstacleConfig: ["## `[[obstacles]]`"],
            TimeConfig: ["## `[time]`"], SolverConfig: ["## `[solver]`"], OutputConfig: ["## `[output]`"],
-           FilamentsConfig: ["## `[filaments.*]`"], NumberTable: [],
+           FilamentsConfig: ["## `[filaments]`"],
            InitialShape: [f'### shape = "{v}"' for v in InitialShape.KEYS],
            Motion: [f'#### motion, kind = "{v}"' for v in Motion.KEYS]}
     for name, cls in docs.builtin_effects().items():
@@ -133,7 +132,7 @@ def test_every_model_has_a_section(docs, page):
         assert f"### `[effects.{name}]`" in headings
     assert page.index("## Top-level keys") < page.index("## `[membrane]`") < page.index("## `[effects.<name>]`") \
         < page.index("## `[[obstacles]]`") < page.index("## `[time]`") < page.index("## `[solver]`") \
-        < page.index("## `[output]`") < page.index("## `[filaments.*]`")
+        < page.index("## `[output]`") < page.index("## `[filaments]`")
 
 
 def test_every_field_has_a_description(docs):

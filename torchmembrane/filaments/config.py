@@ -52,6 +52,10 @@ class ActinConfig(Config):
                                                     "(estimate: no source; fast against p_cap)")
     capture_distance: NonNegative = Field(2.7, description="largest |d| at which an end can tether, nm (estimate: "
                                                            "one monomer length l)")
+    branch_distance: NonNegative | None = Field(None, description="only untethered ends within this distance of "
+                                                                  "the membrane, |d| <= branch_distance, branch, nm; "
+                                                                  "None: at any distance (estimate: Arp2/3 is "
+                                                                  "activated by WAVE at the membrane)")
     branch_angle: OpenAngle = Field(70.0, description="angle between mother and daughter, degrees in (0, 180) "
                                                       "(Arp2/3: Schaus et al., PNAS 2007; Mueller et al., Cell 2017)")
     branch_plane: Vector3 | None = Field(None, description="normal of a plane the branches keep to (e.g. [0, 0, 1] "

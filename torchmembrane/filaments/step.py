@@ -182,7 +182,10 @@ def _branch(fil: Filaments, contact: _Contact, h: float, t_born: float, config: 
     """(e) Untethered ends branch: Poisson(k_br,i h) daughters each, appended as rows."""
     window = config.density_window or band_width
     rho = tethered_density(fil.ends, fil.tethered, x_max, window)  # (F,)
-    k_br = torch.where(fil.untethered, branching_rate(rho, config.k_br_max, band_width, config.n_ref), 0.0)
+    may = fil.untethered  # (F,) tethered and capped filaments do not branch
+    if config.branch_distance is not None:  # nor, then, ends far from the membrane
+        may = may & (contact.distance.abs() <= config.branch_distance)
+    k_br = torch.where(may, branching_rate(rho, config.k_br_max, band_width, config.n_ref), 0.0)
     events = torch.poisson(k_br * h, generator=generator).long()  # (F,)
     mothers = torch.repeat_interleave(torch.arange(len(fil), device=events.device), events)  # (K,)
     if mothers.numel() == 0:

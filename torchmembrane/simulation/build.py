@@ -14,6 +14,8 @@ import torch
 
 from ..config import SceneError
 from ..effects import BuildContext, Effect, build_effects
+from ..filaments.placement import place_filaments
+from ..filaments.process import FilamentProcess
 from ..membrane import Membrane
 from ..obstacles import Obstacles
 from ..process import Process
@@ -74,7 +76,7 @@ def _check_inputs(scene: Scene, effects: list[Effect]) -> None:
     """Scene errors that only the built terms reveal: no term at all, or a term that reads absent obstacles."""
     if not any(effect.terms for effect in effects):
         raise SceneError("effects", "switches on no energy term; name at least one effect, e.g. [effects.bending]")
-    if not scene.obstacles:
+    if not scene.obstacles and scene.filaments is None:
         for effect in effects:
             if any("distances" in getattr(t, "requires", ()) for t in effect.terms.values()):
                 raise SceneError(f"effects.{effect.name}", "reads the obstacles' distances, but the scene has no "
@@ -107,6 +109,21 @@ def _obstacles(scene: Scene, dtype, device) -> Obstacles | None:
     return Obstacles(points, tethered, f_max=f_max, dtype=dtype, device=device)
 
 
+def _filaments(scene: Scene, geometry, generator: torch.Generator):
+    """The initial filaments (filaments.scene), their obstacles and their process; None without [filaments]."""
+    cfg = scene.filaments
+    if cfg is None:
+        return None, None
+    edge = scene.effects.leading_edge if "leading_edge" in scene.effects.active else None
+    band = None if edge is None else (edge.band_centre(scene.membrane.L2), edge.width)
+    filaments = place_filaments(geometry, cfg.count, cfg.depth, generator, band if cfg.placement == "band" else None)
+    process = FilamentProcess(filaments, cfg, scene.membrane.x_max, band, band_width=scene.membrane.L2
+                              if band is None else None, steer_rear=cfg.steer_rear)
+    obstacles = Obstacles(filaments.ends, filaments.tethered, ids=filaments.ids, dtype=geometry.points.dtype,
+                          device=geometry.points.device)
+    return obstacles, process
+
+
 def build(scene: Scene, device: torch.device | str | None = None, points_per_cell: int = 4) -> Run:
     """Build the run of a scene on ``device`` (default CPU) in the scene's dtype."""
     scene.check_supported()
@@ -119,7 +136,10 @@ def build(scene: Scene, device: torch.device | str | None = None, points_per_cel
         geometry = membrane()
         boundary = membrane.boundary(points_per_cell)
     _check_initial_shape(geometry)
-    obstacles = _obstacles(scene, dtype, device)
+    generator = torch.Generator(device=device).manual_seed(scene.seed)
+    obstacles, filament_process = _filaments(scene, geometry, generator)
+    if obstacles is None:
+        obstacles = _obstacles(scene, dtype, device)
     context = BuildContext(membrane, geometry, boundary, obstacles, points_per_cell, scene)
     effects = build_effects(scene.effects, context, dtype=dtype, device=device)
     _check_inputs(scene, effects)
@@ -132,14 +152,15 @@ def build(scene: Scene, device: torch.device | str | None = None, points_per_cel
                                                       max_iter=s.reparametrize_iter, target=s.reparametrize_target,
                                                       hessian="exact" if s.method == "newton" else "projected")))
     motion = None
-    if obstacles is not None:
+    if scene.obstacles:
         motion = PrescribedMotion(scene.obstacles)
         processes.append(ObstacleMotion())
+    if filament_process is not None:
+        processes.append(filament_process)
     for effect in effects:
         processes += effect.processes()
     names = [p.name for p in processes]
     if len(set(names)) != len(names):
         raise ValueError(f"two processes share a name: {names}")
-    generator = torch.Generator(device=device).manual_seed(scene.seed)
     return Run(scene, membrane, problem, effects, processes, motion, s, generator,
                geometry.area_element.detach().clone())

@@ -20,6 +20,8 @@ and a Hessian approximation P_X maps to V^T P_X V with V the (3C, C) matrix of t
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import scipy.sparse
 import torch
@@ -124,3 +126,101 @@ class NormalCoordinates(nn.Module):
         rows = (np.arange(c)[:, None] * 3 + np.arange(3)).reshape(-1)
         cols = np.repeat(np.arange(c), 3)
         return scipy.sparse.csc_matrix((nu.reshape(-1), (rows, cols)), shape=(3 * c, c))
+
+
+class TranslatingNormalCoordinates(NormalCoordinates):
+    """Normal displacements plus one rigid translation of the whole membrane along a unit vector t:
+
+        X_j = X_j^base + w_j nu_j + tau t,          unknowns u = (w, tau): (C + 1,)
+
+    With normal displacements alone the rear boundary can move only along its normal, so a
+    lamellipodium pushed at its front cannot advance: its flat sheets would have to stretch
+    (docs/model.md, "protrusion").  The paper's rear condition r . d = c leaves c free; tau is
+    that freedom.  The gradient is dE/dtau = t . sum_j dE/dX_j.  The Newton step solves the
+    bordered system [[A, b], [b^T, c]] by the Schur complement, with A the exact Hessian in w
+    (QuasistaticProblem.exact_hessian) and the border (b, c) = (V^T H_X t, t^T H_X t) from one
+    Hessian-vector product of the whole energy (:meth:`newton_inverse`).
+
+    Args:
+        membrane: the membrane whose control points it drives.
+        direction: t (3,), normalized here; the protrusion direction (the rear boundary's d).
+    """
+
+    def __init__(self, membrane: Membrane, direction):
+        nn.Module.__init__(self)
+        self.membrane = membrane
+        x = membrane.control_points
+        t = torch.as_tensor(direction, dtype=x.dtype, device=x.device)
+        if t.shape != (3,) or not bool(torch.isfinite(t).all()) or float(torch.linalg.vector_norm(t)) == 0:
+            raise ValueError(f"direction must be a finite non-zero 3-vector, got {direction!r}")
+        self.register_buffer("direction", t / torch.linalg.vector_norm(t))
+        self.shape = tuple(x.shape[:-1])
+        self.u = nn.Parameter(torch.zeros(math.prod(self.shape) + 1, dtype=x.dtype, device=x.device))
+        self.register_buffer("base", x.detach().clone())
+        self.register_buffer("normals", torch.zeros_like(x))
+        self.rebase()
+
+    @property
+    def parameter(self) -> nn.Parameter:
+        return self.u
+
+    @property
+    def w(self) -> torch.Tensor:
+        """(n1 - 1, n2 + 2) the normal displacements, a view of the unknowns."""
+        return self.u[:-1].view(self.shape)
+
+    @property
+    def tau(self) -> torch.Tensor:
+        """() the translation along t, nm."""
+        return self.u[-1]
+
+    @torch.no_grad()
+    def rebase(self) -> None:
+        self.base.copy_(self.membrane.control_points)
+        self.normals.copy_(control_point_normals(self.membrane))
+        self.u.zero_()
+
+    @torch.no_grad()
+    def apply(self) -> None:
+        self.membrane.control_points.copy_(self.base + self.w[..., None] * self.normals + self.tau * self.direction)
+
+    def closure(self, inner):
+        """Apply u, run ``inner`` and set u.grad = (nu . dE/dX, t . sum_j dE/dX_j)."""
+        self.apply()
+        out = inner()
+        grad = self.membrane.control_points.grad
+        if grad is None:
+            self.u.grad = torch.zeros_like(self.u)
+        else:
+            self.u.grad = torch.cat([(grad * self.normals).sum(-1).reshape(-1), (grad.sum((0, 1)) @ self.direction)[None]])
+        return out
+
+    def translation_column(self, problem) -> tuple[torch.Tensor, torch.Tensor]:
+        """(b, c): V^T H_X t (C,) and t^T H_X t (), from one Hessian-vector product at the current shape."""
+        x = self.membrane.control_points
+        self.apply()
+        total, _ = problem()
+        (grad,) = torch.autograd.grad(total, x, create_graph=True)
+        (hv,) = torch.autograd.grad((grad * self.direction).sum(), x)  # H_X t, (n1 - 1, n2 + 2, 3)
+        return (hv * self.normals).sum(-1).reshape(-1).detach(), (hv.sum((0, 1)) @ self.direction).detach()
+
+    def newton_inverse(self, problem, shift: float):
+        """``apply(g) = H^-1 g`` for the bordered Hessian in u (see the class docstring).
+
+        A is shifted as the solver shifts it (``shift`` of its mean diagonal, more until definite);
+        the Schur complement s = c - b^T A^-1 b is kept at least ``shift`` times |c| + the mean
+        diagonal, so that a translation nothing resists (no contact) stays a bounded step.
+        """
+        solve_w = problem.exact_hessian(self.directions(), self.reduction()).factorize(self.w, shift=shift)
+        b, c = self.translation_column(problem)
+        ab = solve_w(b)  # A^-1 b
+        scale = float(solve_w.matrix.diagonal().mean())
+        schur = max(float(c - b @ ab), shift * (abs(float(c)) + scale))
+
+        def apply(g: torch.Tensor) -> torch.Tensor:
+            g = g.reshape(-1)
+            ag = solve_w(g[:-1])
+            y = (g[-1] - b @ ag) / schur
+            return torch.cat([ag - ab * y, y.reshape(1)])
+
+        return apply

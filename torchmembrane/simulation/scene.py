@@ -43,8 +43,8 @@ without a default are required within their section::
                                    # refine_events = true
     [solver]                       # sections.SolverConfig
     [output]                       # checkpoint_every = 5, mesh_every = 5, tensorboard, figures
-    [filaments.polymerization] / .branching / .capping / .untethering
-                                   # tables of positive numbers (format only, see check_supported)
+    [filaments]                    # filaments.scene.FilamentsConfig: the actin rates and the initial
+                                   # filaments (count, placement, depth); they are the obstacles
 """
 from __future__ import annotations
 
@@ -175,8 +175,9 @@ class Scene(Config):
                                                          "(torchmembrane run refuses the scene)")
     solver: SolverConfig = Field(SolverConfig(), description="solver settings: a table [solver]")
     output: OutputConfig = Field(OutputConfig(), description="what a run writes: a table [output]")
-    filaments: Optional[FilamentsConfig] = Field(None, description="filament processes: tables [filaments.*] "
-                                                                   "(format only)")
+    filaments: Optional[FilamentsConfig] = Field(None, description="actin filaments (paper section 5.2): their "
+                                                                   "rates, forces and initial set, a table "
+                                                                   "[filaments]; they are the obstacles")
 
     @field_validator("name")
     @classmethod
@@ -189,6 +190,16 @@ class Scene(Config):
     def _effects_fit_the_scene(self):
         for name in self.effects.active:  # e.g. a leading-edge band that must fit in [0, L2]
             EFFECTS[name].check_scene(self.effects[name], self)
+        if self.filaments is not None:
+            if self.obstacles:
+                raise field_error("filaments", "makes the obstacles (the barbed ends); remove the [[obstacles]] "
+                                               f"tables ({len(self.obstacles)} given) or the [filaments] table")
+            if self.filaments.placement == "band" and "leading_edge" not in self.effects.active:
+                raise field_error("filaments.placement", '"band" needs [effects.leading_edge], which defines the band')
+            if "tether" in self.effects.active and self.effects.tether.f_max != self.filaments.f_max:
+                raise field_error("filaments.f_max", f"must equal effects.tether.f_max = "
+                                                     f"{self.effects.tether.f_max:g} pN (one rupture force), got "
+                                                     f"{self.filaments.f_max:g}")
         return self
 
     # -------------------------------------------------------------- reading
@@ -265,10 +276,6 @@ class Scene(Config):
                 raise NotImplementedError(
                     f"effects.{name} is not implemented yet (the lamellipodium of paper section 5 is a later "
                     "issue); remove the section to run this scene")
-        if self.filaments is not None:
-            raise NotImplementedError(
-                "filaments is not implemented yet (filament processes come with the lamellipodium of paper "
-                "section 5); remove the section to run this scene")
 
     def obstacle_positions(self, t: float) -> list[tuple[float, float, float]]:
         """Positions (nm) of the scene's obstacles at time t (s), in file order."""

@@ -12,13 +12,12 @@ import torch
 from pydantic import Field, model_validator
 
 from ..config import Config, Count, Flag, Integer, NonNegative, Number, Positive, Vector3, choice, field_error
-from ..effects.planned import NumberTable
+from ..filaments.scene import FilamentsConfig  # noqa: F401 (the [filaments] table, re-exported)
 from ..geometry.basis import MIN_N1, MIN_N2
 from ..geometry.quadrature import RULES
 
 SHAPES = ("flat", "hairpin")
 MOTIONS = ("fixed", "piecewise_velocity")
-FILAMENT_PROCESSES = ("polymerization", "branching", "capping", "untethering")
 HAIRPIN_PROFILES = ("smooth", "circular")  # surfaces.Hairpin.profile
 REPARAMETRIZE_TARGETS = ("metric", "area")  # simulation.remesh.TARGETS
 
@@ -277,6 +276,10 @@ class SolverConfig(Config):
     coordinates: choice("control_points", "normal") = Field("control_points", description=(
         'the unknowns: "control_points" (free xyz of the control points, the paper\'s) or "normal" '
         "(normal displacements of the control points)"))
+    translate: Optional[Vector3] = Field(None, description=(
+        "with method = \"newton\" and coordinates = \"normal\": a rigid translation of the whole membrane along "
+        "this direction is one more unknown (simulation.coordinates.TranslatingNormalCoordinates), so that the "
+        "rear boundary can follow a protruding front; unset: none"))
     reparametrize: Flag = Field(False, description="before every time step, move the parametrization towards "
                                                    "the initial one, keeping the shape")
     reparametrize_target: choice(*REPARAMETRIZE_TARGETS) = Field("metric", description=(
@@ -284,6 +287,16 @@ class SolverConfig(Config):
     reparametrize_iter: Count = Field(10, description="L-BFGS iterations of each re-parametrization")
     reparametrize_fidelity: Positive = Field(1e4, description="weight of keeping the shape against the "
                                                               "regularity, dimensionless")
+
+    @model_validator(mode="after")
+    def _translation(self):
+        if self.translate is not None:
+            if not any(self.translate):
+                raise field_error("translate", "must be a non-zero vector, got [0, 0, 0]")
+            if self.method != "newton" or self.coordinates != "normal":
+                raise field_error("translate", 'needs method = "newton" and coordinates = "normal", got '
+                                               f'method = "{self.method}", coordinates = "{self.coordinates}"')
+        return self
 
 
 class OutputConfig(Config):
@@ -296,24 +309,4 @@ class OutputConfig(Config):
     tensorboard: Flag = Field(True, description="write TensorBoard event files in tensorboard/")
     figures: Flag = Field(True, description="draw figures/*.png (energies, solver, forces, snapshots) at the end "
                                             "of torchmembrane run; torchmembrane render draws them later")
-
-
-class FilamentsConfig(Config):
-    """[filaments]: the filament processes, each a table of positive numbers (format only)."""
-
-    polymerization: Optional[NumberTable] = Field(None, description="filament polymerization: named numbers "
-                                                                    "> 0 (keys and units not fixed yet)")
-    branching: Optional[NumberTable] = Field(None, description="filament branching: named numbers > 0 (keys and "
-                                                               "units not fixed yet)")
-    capping: Optional[NumberTable] = Field(None, description="filament capping: named numbers > 0 (keys and "
-                                                             "units not fixed yet)")
-    untethering: Optional[NumberTable] = Field(None, description="filament untethering: named numbers > 0 (keys "
-                                                                 "and units not fixed yet)")
-
-    def to_dict(self) -> dict:
-        return {name: getattr(self, name).to_dict() for name in self.active}
-
-    @property
-    def active(self) -> tuple[str, ...]:
-        return tuple(name for name in FILAMENT_PROCESSES if getattr(self, name) is not None)
 

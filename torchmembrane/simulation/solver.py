@@ -32,7 +32,7 @@ import torch
 
 from ..optim import PreconditionedLBFGS
 from ..optim.linesearch import backtracking
-from .coordinates import ControlPointCoordinates, NormalCoordinates
+from .coordinates import ControlPointCoordinates, NormalCoordinates, TranslatingNormalCoordinates
 from .problem import QuasistaticProblem
 from .sections import SolverConfig
 
@@ -80,6 +80,8 @@ def fixed_point_tolerance(problem: QuasistaticProblem, config: SolverConfig) -> 
 
 def make_coordinates(problem: QuasistaticProblem, config: SolverConfig):
     """The unknowns of ``config.coordinates`` over the problem's membrane."""
+    if config.translate is not None:
+        return TranslatingNormalCoordinates(problem.membrane, config.translate)
     return COORDINATES[config.coordinates](problem.membrane)
 
 
@@ -183,7 +185,10 @@ def solve(problem: QuasistaticProblem, optimizer, config: SolverConfig, coordina
             # a new Hessian every step: keeping one while |g| fell (a chord step) took more steps than it
             # saved, on the section 4 scene (docs/model.md)
             shift = NEWTON_SHIFT if config.newton_shift is None else config.newton_shift
-            hessian = problem.exact_hessian(coords.directions(), coords.reduction()).factorize(params, shift=shift)
+            if hasattr(coords, "newton_inverse"):  # unknowns beyond the per-point ones (a translation)
+                hessian = coords.newton_inverse(problem, shift)
+            else:
+                hessian = problem.exact_hessian(coords.directions(), coords.reduction()).factorize(params, shift=shift)
             step = _newton_step(hessian, coords, closure, float(total))
             out.outer_iterations += 1
             out.iterations += step.iterations

@@ -5,8 +5,10 @@ and moves the filaments on the membrane of the last solve (frozen for the whole 
 then the membrane is solved against the new barbed ends.  The obstacles the push and
 tether terms see are the barbed ends, row for row (``Obstacles.ids`` = ``Filaments.ids``).
 
-Before its step it takes over the ruptures of the last solve: a filament whose obstacle the
-tether effect untethered (its force above F_max, checked after every solve) is untethered.
+The ruptures of a solve (the tether effect untethers an obstacle whose force exceeds F_max,
+after every solve) are taken over by :class:`FilamentRuptures`, an "after" process that marks
+those filaments untethered, so that the filament buffers of every recorded step agree with
+the obstacles.
 """
 from __future__ import annotations
 
@@ -65,8 +67,6 @@ class FilamentProcess(Process):
 
     def step(self, ctx: StepContext) -> list[Event]:
         problem, f = ctx.problem, self.filaments
-        broken = f.tethered & ~problem.obstacles.tethered.to(f.status.device)
-        f.status[broken] = UNTETHERED
         problem.freeze()  # the contact points on the membrane of the last solve
         with torch.no_grad():
             distances, normals = problem.contact_distances()
@@ -90,3 +90,30 @@ class FilamentProcess(Process):
 
     def extra_repr(self) -> str:
         return f"{self.filaments.extra_repr()}, band={self.band}"
+
+
+class FilamentRuptures(Process):
+    """After each solve: a filament whose obstacle lost its tether (the tether effect's rupture) is untethered.
+
+    It reports no events (the rupture process already did), so it never asks for another solve.
+    """
+
+    name = "filament_ruptures"
+    phase = "after"
+    order = 90  # after the tether's rupture
+
+    def __init__(self, filaments: Filaments):
+        super().__init__()
+        self.filaments = filaments
+
+    def step(self, ctx: StepContext) -> list[Event]:
+        f = self.filaments
+        broken = f.tethered & ~ctx.problem.obstacles.tethered.to(f.status.device)
+        f.status[broken] = UNTETHERED
+        return []
+
+    def state(self) -> dict[str, torch.Tensor]:
+        return {}  # the buffers belong to the FilamentProcess
+
+    def load_state(self, state: dict[str, torch.Tensor]) -> None:
+        pass

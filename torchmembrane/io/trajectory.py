@@ -2,7 +2,9 @@
 
     trajectory/membrane.json        the grid and quadrature: the arguments of Membrane(...)
     trajectory/step_000012.pt       {"step", "time", "control_points": (n1 - 1, n2 + 2, 3),
-                                     "obstacles": Obstacles.state() or None}
+                                     "obstacles": Obstacles.state() or None,
+                                     "processes": {name: Process.state()} of the processes that keep
+                                     a state (the filaments), only where there is one}
 
 Each file is written atomically, so writing grows with the number of steps, not with its
 square; a resumed run rewrites the steps after its checkpoint with the same bytes.
@@ -29,13 +31,17 @@ def write_membrane_spec(folder: Path | str, spec: dict) -> None:
 
 
 def write_step(folder: Path | str, step: int, time: float, control_points: torch.Tensor,
-               obstacles: dict | None) -> Path:
-    """Write the state of one step (atomically) and return its path."""
+               obstacles: dict | None, processes: dict | None = None) -> Path:
+    """Write the state of one step (atomically) and return its path; empty process states are left out."""
     path = Path(folder) / "trajectory" / f"step_{step:06d}.pt"
     path.parent.mkdir(parents=True, exist_ok=True)
     buffer = io.BytesIO()
-    torch.save({"step": step, "time": time, "control_points": control_points.detach().cpu().clone(),
-                "obstacles": obstacles}, buffer)
+    content = {"step": step, "time": time, "control_points": control_points.detach().cpu().clone(),
+               "obstacles": obstacles}
+    kept = {name: state for name, state in (processes or {}).items() if state}
+    if kept:
+        content["processes"] = kept
+    torch.save(content, buffer)
     write_bytes_atomic(path, buffer.getvalue(), ".step_")
     return path
 

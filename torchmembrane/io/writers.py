@@ -37,7 +37,7 @@ class TrajectoryWriter:
         self.folder = Path(folder)
 
     def on_step(self, record, state) -> None:
-        write_step(self.folder, state.step, state.time, state.control_points, state.obstacles)
+        write_step(self.folder, state.step, state.time, state.control_points, state.obstacles, state.processes)
 
     def close(self) -> None:
         pass

@@ -15,7 +15,7 @@ import torch
 from ..config import SceneError
 from ..effects import BuildContext, Effect, build_effects
 from ..filaments.placement import place_filaments
-from ..filaments.process import FilamentProcess
+from ..filaments.process import FilamentProcess, FilamentRuptures
 from ..membrane import Membrane
 from ..obstacles import Obstacles
 from ..process import Process
@@ -156,7 +156,7 @@ def build(scene: Scene, device: torch.device | str | None = None, points_per_cel
         motion = PrescribedMotion(scene.obstacles)
         processes.append(ObstacleMotion())
     if filament_process is not None:
-        processes.append(filament_process)
+        processes += [filament_process, FilamentRuptures(filament_process.filaments)]
     for effect in effects:
         processes += effect.processes()
     names = [p.name for p in processes]

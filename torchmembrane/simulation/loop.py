@@ -110,7 +110,7 @@ class Simulation:
             optimizer = optimizer([self.coordinates.parameter])
         self.optimizer = optimizer
         self.before = sorted((p for p in run.processes if p.phase == "before"), key=lambda p: p.order)
-        self.after = [p for p in run.processes if p.phase == "after"]
+        self.after = sorted((p for p in run.processes if p.phase == "after"), key=lambda p: p.order)
         # times are exact fractions of the decimal dt and t_end (0.1 s = 1/10 s), sums of whole steps and
         # their sub-steps, so that t = 1 s after ten steps is 1.0 and not 0.9999999999999999
         self._dt, self._t_end = Fraction(str(self.dt)), Fraction(str(self.t_end))

@@ -59,7 +59,7 @@ from typing import Annotated, Any, Optional
 import torch
 from pydantic import ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from ..config import Config, Integer, SceneError, choice, scene_error, unknown_key
+from ..config import Config, Integer, SceneError, choice, field_error, scene_error, unknown_key
 from ..effects import EFFECTS
 from .sections import (FilamentsConfig, InitialShape, MembraneConfig, Motion, ObstacleConfig, OutputConfig,
                        SolverConfig, TimeConfig)

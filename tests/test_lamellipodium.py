@@ -1,0 +1,229 @@
+"""The lamellipodium (paper section 5): filaments in a scene, the splitting, the translation unknown,
+the measures of a run, and the experiment's outputs read back through the real libraries."""
+from __future__ import annotations
+
+import copy
+import json
+import math
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from torch.func import functional_call
+
+import torchmembrane as tm
+from torchmembrane.filaments import CAPPED, TETHERED, UNTETHERED, mean_azimuth
+from torchmembrane.filaments.measure import edge_curvature, front_position, orientation_histogram, thickness
+from torchmembrane.simulation.coordinates import TranslatingNormalCoordinates
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENE = ROOT / "experiments" / "scenes" / "lamellipodium.toml"
+
+
+def small(count: int = 24, t_end: float = 0.2, **changes) -> dict:
+    """The shipped lamellipodium on a coarse grid with fewer filaments (a dict, for further edits)."""
+    data = tomllib.loads(SCENE.read_text())
+    data = copy.deepcopy(data)
+    data["membrane"].update(n1=7, n2=13)
+    data["filaments"]["count"] = count
+    data["time"]["t_end"] = t_end
+    data["output"].update(figures=False, tensorboard=False, checkpoint_every=1)
+    for key, value in changes.items():
+        section, name = key.split(".")
+        data[section][name] = value
+    return data
+
+
+def to_toml(data: dict, prefix: str = "") -> str:
+    """TOML text of a scene dict of tables, numbers, strings, booleans and lists (enough for these tests)."""
+    def value(v):
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return json.dumps(v)
+        if isinstance(v, (list, tuple)):
+            return "[" + ", ".join(value(x) for x in v) + "]"
+        return repr(v)
+
+    lines = [f"{k} = {value(v)}" for k, v in data.items() if not isinstance(v, dict)]
+    for k, v in data.items():
+        if isinstance(v, dict):
+            lines += ["", f"[{prefix}{k}]", to_toml(v, f"{prefix}{k}.")]
+    return "\n".join(lines)
+
+
+def test_the_filaments_start_in_the_band_inside_the_cell_facing_the_membrane():
+    run = tm.build(tm.Scene.from_dict(small()))
+    process = next(p for p in run.processes if p.name == "filaments")
+    f, problem = process.filaments, run.problem
+    assert len(f) == 24 and bool((f.status == UNTETHERED).all())
+    assert torch.equal(problem.obstacles.points, f.ends) and torch.equal(problem.obstacles.ids, f.ids)
+    problem.freeze()
+    d, normals = problem.contact_distances()
+    assert torch.allclose(d, torch.ones_like(d), atol=0.05)  # depth 1 nm inside, along the normal
+    assert bool(((f.directions * normals).sum(-1) > 0).all())  # they face the membrane
+    assert bool(process.in_band(problem.contact.params[:, 1]).all())
+
+
+@pytest.mark.parametrize("edit, path, message", [
+    (lambda d: d.update(obstacles=[{"position": [0.0, 0.0, 0.0]}]), "filaments", "remove the [[obstacles]]"),
+    (lambda d: d["filaments"].update(f_max=3.0), "filaments.f_max", "must equal effects.tether.f_max = 2 pN"),
+    (lambda d: d["effects"].pop("leading_edge"), "filaments.placement", "needs [effects.leading_edge]"),
+    (lambda d: d["filaments"].update(count=0), "filaments.count", ">= 1"),
+    (lambda d: d["filaments"].update(k_p_max=float("inf")), "filaments.k_p_max", "finite"),
+    (lambda d: d["filaments"].update(branch_angle=180.0), "filaments.branch_angle", "must be < 180"),
+    (lambda d: d["effects"]["leading_edge"].update(width=1000.0), "effects.leading_edge.width", "smaller than"),
+])
+def test_inconsistent_filament_scenes_are_refused_by_name(edit, path, message):
+    data = small()
+    edit(data)
+    with pytest.raises(tm.SceneError) as err:
+        tm.Scene.from_dict(data)
+    assert err.value.path == path and message in str(err.value), str(err.value)
+
+
+def test_a_step_moves_the_filaments_the_obstacles_follow_and_the_rear_turns_with_them():
+    run = tm.build(tm.Scene.from_dict(small()))
+    sim = tm.Simulation(run, t_end=0.2)
+    sim.step()  # the relaxation
+    f = next(p for p in run.processes if p.name == "filaments").filaments
+    before = f.ends.clone()
+    record = sim.step()
+    assert len(f) >= 24 and not torch.equal(f.ends[:24], before)
+    assert torch.equal(run.problem.obstacles.points, f.ends)
+    assert torch.equal(run.problem.obstacles.tethered, f.tethered)
+    omega = float(mean_azimuth(f.directions, f.uncapped))
+    direction = run.problem.energy.terms["rear"].direction
+    assert torch.allclose(direction, torch.tensor([0.0, math.cos(omega), math.sin(omega)], dtype=direction.dtype))
+    assert any(e["kind"] in ("tether", "cap", "branch") for e in record.events)
+
+
+def test_a_rupture_by_the_tether_effect_untethers_its_filament():
+    run = tm.build(tm.Scene.from_dict(small()))
+    process = next(p for p in run.processes if p.name == "filaments")
+    f, obstacles = process.filaments, run.problem.obstacles
+    f.status[:4] = TETHERED
+    process.sync_obstacles(run.problem)
+    obstacles.untether(torch.arange(len(f)) == 2)  # what TetherRupture does when the tether breaks
+    ruptures = next(p for p in run.processes if p.name == "filament_ruptures")
+    assert ruptures.phase == "after" and ruptures.step(tm.StepContext(run.problem, 0.0, 0.1, run.generator)) == []
+    assert f.status[:4].tolist() == [TETHERED, TETHERED, UNTETHERED, TETHERED]
+    assert torch.equal(obstacles.tethered, f.tethered)
+
+
+def _states(data: dict, steps: int, restart_at: int | None = None):
+    run = tm.build(tm.Scene.from_dict(data))
+    sim = tm.Simulation(run)
+    for k in range(steps):
+        if restart_at is not None and k == restart_at:
+            state = sim.state()
+            run = tm.build(tm.Scene.from_dict(data))
+            sim = tm.Simulation(run)
+            sim.restore(state)
+        sim.step()
+    return sim.state()
+
+
+def test_a_seed_repeats_the_run_and_a_restored_state_repeats_it_bitwise():
+    from test_resume import assert_same
+
+    data = small(count=16, t_end=0.3)
+    a, b = _states(data, 4), _states(data, 4, restart_at=2)
+    assert_same(a.to_dict(), b.to_dict())
+    other = copy.deepcopy(data)
+    other["seed"] = 1
+    c = _states(other, 2)
+    assert not torch.equal(c.processes["filaments"]["directions"][:16], a.processes["filaments"]["directions"][:16])
+
+
+def test_the_translation_unknown_has_the_right_gradient_and_newton_inverse():
+    run = tm.build(tm.Scene.from_dict(small()))
+    sim = tm.Simulation(run, t_end=0.2)
+    sim.step()
+    problem = run.problem
+    problem.freeze()
+    coords = TranslatingNormalCoordinates(problem.membrane, (0.0, 1.0, 0.0))
+    coords.closure(problem.closure)
+    g = coords.u.grad.clone()
+    base, nu, t = coords.base.clone(), coords.normals.clone(), coords.direction.clone()
+
+    def energy(u):
+        x = base + u[:-1].reshape(base.shape[:-1])[..., None] * nu + u[-1] * t
+        return functional_call(problem, {"membrane.control_points": x}, ())[0]
+
+    u0 = torch.zeros_like(coords.u)
+    eps = 1e-4
+    e = torch.zeros_like(u0)
+    e[-1] = eps
+    fd = (energy(u0 + e) - energy(u0 - e)) / (2 * eps)
+    assert float(g[-1]) == pytest.approx(float(fd), rel=1e-6, abs=1e-8)
+    hessian = torch.autograd.functional.hessian(energy, u0, vectorize=True)
+    apply = coords.newton_inverse(problem, shift=1e-12)
+    v = torch.randn(u0.shape, generator=torch.Generator().manual_seed(0), dtype=u0.dtype)
+    mine = apply(v)
+    # without P_sym (left out of the Hessian) and the shift, H mine = v
+    exact = torch.linalg.solve(hessian, v)
+    assert float(torch.linalg.vector_norm(mine - exact) / torch.linalg.vector_norm(exact)) < 1e-3
+
+
+def test_the_measures_of_a_circular_hairpin_are_its_radius_front_and_curvature():
+    from torchmembrane.surfaces import Hairpin
+
+    hp = Hairpin(L1=200.0, flat=300.0, turn=250.0, profile="circular")
+    radius = 250.0 / math.pi
+    centre = hp.fn(torch.zeros(1, dtype=torch.float64), torch.tensor([425.0], dtype=torch.float64))[0]
+
+    def shifted(s1, s2):
+        return hp.fn(s1, s2) - centre + torch.tensor([0.0, 0.0, 0.0], dtype=torch.float64)
+
+    mem = tm.Membrane.fit(shifted, 9, 49, 200.0, hp.L2, rule="radon7", q=1)
+    assert front_position(mem) == pytest.approx(0.0, abs=0.05)
+    assert thickness(mem, 150.0) == pytest.approx(2 * radius, rel=2e-3)
+    assert edge_curvature(mem) == pytest.approx(1 / radius, rel=2e-2)
+    assert math.isnan(thickness(mem, 1000.0))  # the sheets are only 300 nm long
+    directions = torch.tensor([[0.0, 1.0, 0.0], [1.0, 1.0, 0.0], [-1.0, 1.0, 0.0], [0.0, 1.0, 0.0], [0, 0, 1.0]],
+                              dtype=torch.float64)
+    ends = torch.tensor([[0.0, -10.0, 0.0], [0.0, -50.0, 0.0], [0.0, -99.0, 0.0], [0.0, -150.0, 0.0],
+                         [0.0, 0.0, 0.0]], dtype=torch.float64)
+    hist = orientation_histogram(directions, ends, torch.tensor([True, True, True, True, True]), 0.0)
+    counts = dict(zip(hist["edges"][:-1], hist["counts"]))
+    assert sum(hist["counts"]) == 3 and counts[0.0] == 1 and counts[40.0] == 1 and counts[-50.0] == 1
+
+
+def test_the_experiment_writes_its_summary_figures_meshes_and_histograms(tmp_path):
+    """experiments/lamellipodium.py on a small scene: summary lists, PNGs, PLY through trimesh, TensorBoard."""
+    import subprocess
+    import sys
+
+    import trimesh
+    from PIL import Image
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    data = small(count=16, t_end=0.3)
+    data["output"].update(figures=True, tensorboard=True)
+    scene = tmp_path / "small.toml"
+    scene.write_text(to_toml(data))
+    out = tmp_path / "run"
+    proc = subprocess.run([sys.executable, str(ROOT / "experiments" / "lamellipodium.py"), "--out", str(out),
+                           "--scene", str(scene), "--no-progress"], capture_output=True, text=True, timeout=900)
+    assert proc.returncode in (0, 3), proc.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    n = len(summary["time"])
+    assert n == len(list((out / "trajectory").glob("step_*.pt"))) >= 4
+    for key in ("thickness", "front", "protrusion_speed", "leading_edge_curvature", "n_tethered", "n_untethered",
+                "n_capped"):
+        assert len(summary[key]) == n, key
+    assert summary["thickness"][0] == pytest.approx(180.0, rel=0.15)  # 2 x 90 nm at the start, relaxed on 7 x 13
+    assert all(a + b + c >= 16 for a, b, c in zip(summary["n_tethered"], summary["n_untethered"],
+                                                     summary["n_capped"]))
+    assert set(summary["orientation_hist"]) == {"0.15", "0.3"}
+    for name in ("series", "fig8", "orientation"):
+        with Image.open(out / "figures" / f"{name}.png") as image:
+            assert image.size[0] > 400 and len(set(image.convert("L").getdata())) > 20
+    mesh = trimesh.load(out / "meshes" / "fig8_t0.3.ply")
+    assert len(mesh.faces) > 1000
+    acc = EventAccumulator(str(out / "tensorboard" / "lamellipodium"), size_guidance={"histograms": 0}).Reload()
+    assert "filaments/orientation_deg" in acc.Tags()["histograms"]
+    assert len(acc.Scalars("lamellipodium/front")) == n

@@ -1,18 +1,22 @@
-"""The torchmembrane command line: run, describe, render, export.
+"""The torchmembrane command line: run, sweep, describe, render, export.
 
     torchmembrane run SCENE --out DIR [--resume | --overwrite] [--device cpu|cuda] [--threads N]
     torchmembrane describe SCENE
+    torchmembrane sweep SCENE --vary KEY=V1,V2,... [--vary ...] [--seeds N] --out DIR [--scheduler ADDRESS] [--workers N]
     torchmembrane render DIR
     torchmembrane export DIR [--format ply|obj|stl] [--dir TARGET]
     torchmembrane --version            (also: python -m torchmembrane ...)
 
-stdout carries only the result (the run's JSON summary, the paths written); messages,
-warnings and the progress bar go to stderr.  Exit codes:
+stdout carries only the result (the run's JSON summary, the sweep's counts, the paths
+written); messages, warnings and the progress bar go to stderr.  Exit codes:
 
     0    done
-    1    the run failed (a non-finite energy, a disk that is full or read-only, ...)
-    2    bad input: the scene, the arguments, or a run folder that cannot be used as asked
-    3    the run finished, but some steps did not converge (listed on stderr)
+    1    the run failed (a non-finite energy, a disk that is full or read-only, ...); for a sweep:
+         some runs failed (each one's error is in sweep.csv)
+    2    bad input: the scene, the arguments, a run folder that cannot be used as asked, a sweep
+         key or value, a scheduler that cannot be reached
+    3    the run finished, but some steps did not converge (listed on stderr); for a sweep: every
+         run finished, some with steps that did not converge
     130  stopped by SIGINT, 143 by SIGTERM: checkpointed; the message says how to resume
 """
 from __future__ import annotations
@@ -151,6 +155,57 @@ def _run(args) -> int:
     return 0
 
 
+def _sweep(args) -> int:
+    from .sweep.execute import connect
+    from .sweep.plan import plan_sweep
+    from .sweep.run import FIGURE, PLAN, run_plan
+
+    plan = plan_sweep(args.scene, args.vary, args.seeds)  # every run validated before anything starts
+    out = Path(args.out)
+    stopped = {"signal": None}
+
+    def terminate(signum, frame):
+        stopped["signal"] = signum
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, terminate)
+    try:
+        with connect(args.scheduler, args.workers, args.connect_timeout) as client:
+            print(f"sweep: {len(plan.runs)} runs on {len(client.scheduler_info()['workers'])} workers; "
+                  f"dashboard: {client.dashboard_link}", file=sys.stderr)
+            index = run_plan(plan, out, client, progress=not args.no_progress)
+    except KeyboardInterrupt:
+        signum = stopped["signal"] or signal.SIGINT
+        if (out / "sweep.csv").exists():
+            print(f"stopped by {signal.Signals(signum).name}: the finished runs and the checkpoints are kept "
+                  f"({out / 'sweep.csv'}); continue by running the same command again", file=sys.stderr)
+        else:
+            print(f"stopped by {signal.Signals(signum).name} before the sweep started; nothing was written",
+                  file=sys.stderr)
+        return 128 + int(signum)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    counts = index["status"].value_counts()
+    unconverged = int((index["n_unconverged_steps"] > 0).sum()) if "n_unconverged_steps" in index else 0
+    result = {"index": str(out / "sweep.csv"), "plan": str(out / PLAN), "runs": len(index),
+              **{status: int(counts.get(status, 0)) for status in ("done", "failed", "pending")},
+              "unconverged": unconverged}
+    if (out / FIGURE).exists():
+        result["figure"] = str(out / FIGURE)
+    print(json.dumps(result, indent=2))
+    for row in index[index["status"] == "failed"].itertuples():
+        print(f"error: run {row.folder} failed: {row.error}", file=sys.stderr)
+    if result["failed"]:
+        print(f"error: {result['failed']} of {len(index)} runs failed; running the same command again "
+              "retries them from their checkpoints", file=sys.stderr)
+        return EXIT_FAILED
+    if unconverged:
+        print(f"error: {unconverged} runs finished with steps that did not converge (n_unconverged_steps in "
+              f"{out / 'sweep.csv'})", file=sys.stderr)
+        return EXIT_UNCONVERGED
+    return 0
+
+
 def _render(args) -> int:
     from .io.render import render
 
@@ -191,6 +246,22 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--threads", type=int, default=1,
                    help="CPU threads of torch (default 1: faster than 2 for the shipped scenes, see README)")
+    p = sub.add_parser("sweep", help="run a scene over the product of varied values and seeds, on Dask",
+                       description="Run the cartesian product of the --vary values and the seeds, one run "
+                       "folder each under --out, with the index sweep.csv and the figure sweep.png.")
+    p.add_argument("scene", help="the scene file (TOML)")
+    p.add_argument("--vary", action="append", default=[], metavar="KEY=V1,V2,...",
+                   help="a dotted scene key and its values as TOML values, e.g. effects.bending.mu_bend=60,82 "
+                        "(repeat for more keys)")
+    p.add_argument("--seeds", type=int, default=1, help="seeds per combination: the scene's seed and the next "
+                                                        "N - 1 (default 1)")
+    p.add_argument("--out", required=True, help="the sweep folder (run it again to continue a sweep)")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="a Dask scheduler, e.g. tcp://10.0.0.1:8786 (default: a local cluster)")
+    p.add_argument("--workers", type=int, default=None, help="worker processes of the local cluster "
+                                                             "(default: one per core)")
+    p.add_argument("--connect-timeout", type=float, default=10.0, help="s to reach --scheduler (default 10)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p = sub.add_parser("describe", help="print the scene: sizes, obstacles, solver, the cost of each term")
     p.add_argument("scene", help="the scene file (TOML)")
     p = sub.add_parser("render", help="figures from a run folder")
@@ -216,13 +287,18 @@ def main(argv=None) -> int:
     from .simulation.scene import in_file
 
     warnings.formatwarning = _warning
-    commands = {"run": _run, "describe": _describe, "render": _render, "export": _export}
+    commands = {"run": _run, "sweep": _sweep, "describe": _describe, "render": _render, "export": _export}
+    bad_input = (UsageError, RunFolderError)
+    if args.command == "sweep":  # imported only here: the sweep's pandas and Dask stay out of the other commands
+        from .sweep.keys import SweepError
+
+        bad_input += (SweepError,)
     try:
         return commands[args.command](args)
     except SceneError as err:
         print(f"error: {in_file(err, args.scene) if hasattr(args, 'scene') else err}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    except (UsageError, RunFolderError) as err:
+    except bad_input as err:
         print(f"error: {err}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except FloatingPointError as err:

@@ -24,6 +24,7 @@ import json
 import shutil
 import signal
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -48,9 +49,10 @@ class RunFolderError(ValueError):
     """A run folder cannot be used as asked: it holds another run, or has no checkpoint to resume."""
 
 
-def scene_hash(scene: Scene) -> str:
-    """sha256 of the validated scene's canonical JSON (Scene.to_dict, sorted keys)."""
-    return hashlib.sha256(json.dumps(scene.to_dict(), sort_keys=True).encode()).hexdigest()
+def scene_hash(scene: Scene | dict) -> str:
+    """sha256 of the validated scene's canonical JSON (Scene.to_dict, or such a dict itself; sorted keys)."""
+    data = scene if isinstance(scene, dict) else scene.to_dict()
+    return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()
 
 
 def _flat(value, prefix: str = "") -> dict:
@@ -183,7 +185,10 @@ def run_scene(scene: Scene, out: Path | str, *, resume: bool = False, overwrite:
     def handler(signum, frame):
         stop["signal"] = signum
 
-    old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    # only the main thread may take signals; in a worker thread (a sweep's Dask task) the process's own
+    # handling applies, and a run cut short there resumes from its last checkpoint
+    on_main = threading.current_thread() is threading.main_thread()
+    old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)} if on_main else {}
     total_steps = int(round(scene.time.t_end / scene.time.dt))
     bar = tqdm(total=total_steps, initial=min(int(round(sim.time / scene.time.dt)), total_steps),
                disable=not progress, desc=scene.name, unit="step")

@@ -10,6 +10,7 @@ The public API (everything else is private machinery):
     outputs           read_records, read_trajectory, membrane_at, render, save_meshes
     effects           Effect, register_effect, EFFECTS, BuildContext, HessianShare, Config
     processes         Process, Event, StepContext
+    sweeps            run_sweep (torchmembrane.sweep: plan, index, figure), imported on first use
 
 A new effect is an :class:`Effect` subclass with a pydantic :class:`Config`, registered with
 :func:`register_effect`; a scene switches it on with ``[effects.<name>]`` and, when the effect
@@ -40,6 +41,17 @@ __all__ = [
     "LineSamples", "Membrane", "Obstacles", "PointBasis", "Process", "QuasistaticProblem", "Run", "Scene",
     "SceneError", "Simulation", "SimulationState", "StepContext", "StepRecord", "build", "energies", "load_scene",
     "make_rule", "membrane_at", "read_records", "read_trajectory", "register_effect", "render", "run_scene",
-    "save_meshes", "simulate", "surfaces",
+    "run_sweep", "save_meshes", "simulate", "surfaces",
 ]
 __version__ = "0.1.0"
+
+
+def __getattr__(name: str):
+    """``run_sweep`` and the ``sweep`` package, imported on first use: ``import torchmembrane`` stays
+    without Dask and pandas (tests/test_startup.py)."""
+    if name in ("run_sweep", "sweep"):
+        import importlib
+
+        sweep = importlib.import_module(".sweep", __name__)
+        return sweep if name == "sweep" else sweep.run_sweep
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

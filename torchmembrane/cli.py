@@ -157,11 +157,13 @@ def _run(args) -> int:
 
 def _sweep(args) -> int:
     from .sweep.execute import connect
+    from .sweep.folders import check_folders
     from .sweep.plan import plan_sweep
     from .sweep.run import FIGURE, PLAN, run_plan
 
     plan = plan_sweep(args.scene, args.vary, args.seeds)  # every run validated before anything starts
     out = Path(args.out)
+    check_folders(plan, out)  # and the run folders, before the cluster
     stopped = {"signal": None}
 
     def terminate(signum, frame):

@@ -88,7 +88,13 @@ def write_index(folder: str | Path, frame: pd.DataFrame) -> Path:
     return path
 
 
+# pandas 3 parses floats round-trip by default (and deprecates the argument); pandas 2 must be asked
+_ROUND_TRIP = {} if int(pd.__version__.split(".")[0]) >= 3 else {"float_precision": "round_trip"}
+
+
 def read_index(folder: str | Path) -> pd.DataFrame:
-    """``folder/sweep.csv`` as a DataFrame; the numbers read back bitwise (round-trip float parsing)."""
-    return pd.read_csv(Path(folder) / INDEX, float_precision="round_trip", keep_default_na=False,
-                       na_values=[""])
+    """``folder/sweep.csv`` as a DataFrame; the numbers read back bitwise (round-trip float parsing).
+
+    Only empty cells are missing values (NaN), so a string value such as ``NA`` stays a string.
+    """
+    return pd.read_csv(Path(folder) / INDEX, keep_default_na=False, na_values=[""], **_ROUND_TRIP)

@@ -94,7 +94,7 @@ def format_value(value: Any) -> str:
 
 def folder_name(values: dict[str, Any], seed: int) -> str:
     """``KEY=VALUE__...__seed=S`` (see the module docstring)."""
-    parts = [f"{key}={format_value(value)}" for key, value in values.items() if key != "seed"]
+    parts = [f"{_UNSAFE.sub('_', key)}={format_value(value)}" for key, value in values.items() if key != "seed"]
     return "__".join(parts + [f"seed={seed}"])
 
 

@@ -46,6 +46,14 @@ def _plan_record(plan: Plan) -> dict:
             "runs": [{"name": r.name, "values": r.values, "seed": r.seed} for r in plan.runs]}
 
 
+def _finished(plan: Plan, out: Path, outcomes: dict[str, Outcome]) -> dict[str, Outcome]:
+    """``outcomes`` (updated in place) with every run not in it that its folder shows finished."""
+    for run in plan.runs:
+        if run.name not in outcomes and (summary := finished_summary(out / run.name, run)) is not None:
+            outcomes[run.name] = Outcome(name=run.name, status="done", summary=summary)
+    return outcomes
+
+
 def run_plan(plan: Plan, out: str | Path, client, *, progress: bool = False, figure: bool = True) -> pd.DataFrame:
     """Run a validated plan into the sweep folder ``out`` on a Dask ``client``; returns the index.
 
@@ -58,17 +66,13 @@ def run_plan(plan: Plan, out: str | Path, client, *, progress: bool = False, fig
     check_folders(plan, out)
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out / PLAN, _plan_record(plan))
-    outcomes = {}
-    for run in plan.runs:
-        summary = finished_summary(out / run.name, run)
-        if summary is not None:
-            outcomes[run.name] = Outcome(name=run.name, status="done", summary=summary)
+    outcomes = _finished(plan, out, {})
     writer = _IndexWriter(plan, out)
     writer(outcomes, force=True)
     try:
         execute(plan, out, client, outcomes=outcomes, on_outcome=writer, progress=progress)
-    finally:
-        frame = writer(outcomes, force=True)
+    finally:  # interrupted too: runs that finished but whose result did not come back are done
+        frame = writer(_finished(plan, out, outcomes), force=True)
     if figure and (frame["status"] == "done").any():
         save_sweep_figure(frame, plan.keys, out / FIGURE, title=plan.scene["name"])
     return frame

@@ -102,6 +102,16 @@ BENCHMARKS: list[Benchmark] = [
         args=("--t-end", "0.5"),
         quick_args=("--quick",),
     ),
+    Benchmark(
+        "sweep",
+        "bench_sweep.py",
+        "Sweep throughput: runs per minute of the minimal scene (shortened to t_end = 0.3 s) on a LocalCluster "
+        "of 1 and of 2 worker processes, one after the other in one run, with where the time goes (the task, "
+        "the solver's steps, the idle worker time that holds the imports and the scheduling), and one "
+        "`torchmembrane run` subprocess for the cost a shell loop pays per run.",
+        args=("--runs", "8", "--t-end", "0.3"),
+        quick_args=("--quick",),
+    ),
 ]
 
 

@@ -82,7 +82,7 @@ def sweep_figure(frame: pd.DataFrame, keys: Sequence[str], numbers: Sequence[str
             ax.legend(fontsize=6)
     for ax in axes[len(panels):]:
         ax.set_visible(False)
-    spread = "mean and one standard deviation over " + (f"{seeds} seeds" if seeds > 1 else "1 seed")
+    spread = f"mean and one standard deviation over {seeds} seeds" if seeds > 1 else "one seed (no error bars)"
     fig.suptitle(f"{title}{': ' if title else ''}{len(done)} of {len(frame)} runs done; {spread}", fontsize=10)
     return fig
 

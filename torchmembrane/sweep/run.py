@@ -26,17 +26,20 @@ FIGURE = "sweep.png"
 
 
 class _IndexWriter:
-    """Rewrites the index after each outcome, at most every ``interval`` s (and always when forced)."""
+    """Rewrites the index after each outcome (always when forced), at most every ``interval`` s and
+    at most every ten times as long as the last write took, so a huge index does not hold the client."""
 
     def __init__(self, plan: Plan, out: Path, interval: float = 1.0):
-        self.plan, self.out, self.interval, self.last = plan, out, interval, -float("inf")
+        self.plan, self.out, self.interval, self.last, self.took = plan, out, interval, -float("inf"), 0.0
 
     def __call__(self, outcomes: dict[str, Outcome], force: bool = False) -> pd.DataFrame | None:
-        if not force and time.monotonic() - self.last < self.interval:
+        start = time.monotonic()
+        if not force and start - self.last < max(self.interval, 10 * self.took):
             return None
         frame = index_frame(self.plan, outcomes)
         write_index(self.out, frame)
         self.last = time.monotonic()
+        self.took = self.last - start
         return frame
 
 

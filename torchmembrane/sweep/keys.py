@@ -143,5 +143,7 @@ def with_value(data: dict, key: str, value: Any) -> dict:
 
 def describe_error(assignment: dict[str, Any], err: SceneError) -> SweepError:
     """A scene error of one combination, naming the varied keys and values that led to it."""
+    if not assignment:  # the base scene itself
+        return SweepError(str(err))
     values = " ".join(f"{k}={v!r}" for k, v in assignment.items())
     return SweepError(f"--vary {values}: {err}")

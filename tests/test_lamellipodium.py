@@ -218,12 +218,16 @@ def test_the_experiment_writes_its_summary_figures_meshes_and_histograms(tmp_pat
     assert summary["thickness"][0] == pytest.approx(180.0, rel=0.15)  # 2 x 90 nm at the start, relaxed on 7 x 13
     assert all(a + b + c >= 16 for a, b, c in zip(summary["n_tethered"], summary["n_untethered"],
                                                      summary["n_capped"]))
-    assert set(summary["orientation_hist"]) == {"0.15", "0.3"}
+    assert set(summary["orientation_hist"]) in ({"0.1", "0.3"}, {"0.2", "0.3"})  # the recorded times nearest 0.15, 0.3
     for name in ("series", "fig8", "orientation"):
         with Image.open(out / "figures" / f"{name}.png") as image:
-            assert image.size[0] > 400 and len(set(image.convert("L").getdata())) > 20
+            assert image.size[0] > 400 and len(np.unique(np.asarray(image.convert("L")))) > 20
+    from torchmembrane.io.render import membrane_at
+
     mesh = trimesh.load(out / "meshes" / "fig8_t0.3.ply")
-    assert len(mesh.faces) > 1000
+    filaments = summary["n_tethered"][-1] + summary["n_untethered"][-1] + summary["n_capped"][-1]
+    membrane_faces = len(membrane_at(out, n - 1).to_trimesh().faces)
+    assert len(mesh.faces) == membrane_faces + 24 * filaments  # a 6-sided cylinder per filament: 24 triangles
     acc = EventAccumulator(str(out / "tensorboard" / "lamellipodium"), size_guidance={"histograms": 0}).Reload()
     assert "filaments/orientation_deg" in acc.Tags()["histograms"]
     assert len(acc.Scalars("lamellipodium/front")) == n

@@ -112,6 +112,16 @@ BENCHMARKS: list[Benchmark] = [
         args=("--runs", "8", "--t-end", "0.3"),
         quick_args=("--quick",),
     ),
+    Benchmark(
+        "lamellipodium",
+        "bench_lamellipodium.py",
+        "The lamellipodium scene (issue 17): wall time per simulated second after the relaxation, split into "
+        "the membrane solve, the distance queries and the filament step, for 100, 1000 and 10000 filaments at "
+        "t = 0 (goals: the 120 s run in under 10 minutes on one thread; filament step and distances under a "
+        "fifth of the total at 1000 filaments).",
+        args=("--counts", "100", "1000", "10000", "--steps", "3"),
+        quick_args=("--quick",),
+    ),
 ]
 
 

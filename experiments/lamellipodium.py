@@ -27,7 +27,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import signal
 import sys
 from pathlib import Path
 
@@ -41,7 +40,7 @@ from torchmembrane.filaments.measure import edge_curvature, front_position, orie
 from torchmembrane.io.checkpoint import write_json_atomic
 from torchmembrane.io.render import membrane_at, render
 from torchmembrane.io.trajectory import read_steps
-from torchmembrane.simulation.runner import RunFolderError, run_scene
+from torchmembrane.simulation.runner import RunFolderError, exit_code, run_scene
 from torchmembrane.simulation.scene import Scene, load_scene
 
 SCENE = Path(__file__).resolve().parent / "scenes" / "lamellipodium.toml"
@@ -289,12 +288,6 @@ def main(argv=None) -> dict:
     print(json.dumps(last, indent=2))
     return summary
 
-
-def exit_code(summary: dict) -> int:
-    """0 done, 3 unconverged steps, 128 + signal when stopped (as torchmembrane run)."""
-    if summary.get("stopped"):
-        return 128 + int(signal.Signals[summary["signal"]]) if summary.get("signal") else 1
-    return 3 if summary.get("unconverged_steps") else 0
 
 
 if __name__ == "__main__":

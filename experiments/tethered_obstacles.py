@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
 import sys
 from pathlib import Path
 
@@ -37,7 +36,7 @@ from torchmembrane.io.figures import save_meshes, section
 from torchmembrane.io.render import membrane_at, read_records, render
 from torchmembrane.simulation import analysis
 from torchmembrane.config import SceneError
-from torchmembrane.simulation.runner import RunFolderError, run_scene
+from torchmembrane.simulation.runner import RunFolderError, exit_code, run_scene
 from torchmembrane.simulation.scene import Scene, load_scene
 
 SCENE = Path(__file__).resolve().parent / "scenes" / "tethered_obstacles.toml"
@@ -205,12 +204,6 @@ def _run(args, scene: Scene) -> dict:
     print(json.dumps({k: summary.get(k) for k in keys}, indent=2))
     return summary
 
-
-def exit_code(summary: dict) -> int:
-    """The command line's exit code of a run: 0 done, 3 unconverged steps, 128 + signal when stopped."""
-    if summary.get("stopped"):
-        return 128 + int(signal.Signals[summary["signal"]]) if summary.get("signal") else 1
-    return 3 if summary.get("unconverged_steps") else 0
 
 
 if __name__ == "__main__":

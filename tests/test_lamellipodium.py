@@ -14,7 +14,8 @@ import torch
 from torch.func import functional_call
 
 import torchmembrane as tm
-from torchmembrane.filaments import CAPPED, TETHERED, UNTETHERED, mean_azimuth
+from torchmembrane.filaments import CAPPED as CAPPED_STATUS
+from torchmembrane.filaments import TETHERED, UNTETHERED, mean_azimuth
 from torchmembrane.filaments.measure import edge_curvature, front_position, orientation_histogram, thickness
 from torchmembrane.simulation.coordinates import TranslatingNormalCoordinates
 
@@ -231,3 +232,78 @@ def test_the_experiment_writes_its_summary_figures_meshes_and_histograms(tmp_pat
     acc = EventAccumulator(str(out / "tensorboard" / "lamellipodium"), size_guidance={"histograms": 0}).Reload()
     assert "filaments/orientation_deg" in acc.Tags()["histograms"]
     assert len(acc.Scalars("lamellipodium/front")) == n
+
+
+# ---------------------------------------------------------------------- hard cases (docs/hard-cases.md)
+def quiet_filaments(**changes) -> dict:
+    """The small scene with every filament process off unless ``changes`` switch it on."""
+    data = small()
+    data["filaments"].update({"k_p_max": 0.0, "k_br_max": 0.0, "p_cap": 0.0, "k_tether": 0.0, **changes})
+    return data
+
+
+def test_barbed_ends_exactly_on_the_membrane_push_nothing_and_then_grow_into_it():
+    data = small(count=24)
+    data["filaments"]["depth"] = 0.0
+    run = tm.build(tm.Scene.from_dict(data))
+    process = next(p for p in run.processes if p.name == "filaments")
+    run.problem.freeze()
+    d, _ = run.problem.contact_distances()
+    forces = run.problem.net_obstacle_forces()
+    assert float(d.abs().max()) < 0.05 and bool(torch.isfinite(forces).all())  # on the spline, to its fit
+    before = process.filaments.ends.clone()
+    sim = tm.Simulation(run, t_end=0.1)
+    sim.step()
+    record = sim.step()
+    assert all(math.isfinite(v) for v in record.parts.values())
+    assert float(torch.linalg.vector_norm(process.filaments.ends[:24] - before, dim=-1).max()) > 1.0
+    assert max(record.obstacle_forces) > 0  # they push once grown
+
+
+def test_ten_thousand_filaments_take_one_vectorized_step():
+    data = small(count=10_000)
+    run = tm.build(tm.Scene.from_dict(data))
+    process = next(p for p in run.processes if p.name == "filaments")
+    events = process.step(tm.StepContext(run.problem, 0.0, 0.1, run.generator))
+    f = process.filaments
+    assert len(f) >= 10_000 and bool(torch.isfinite(f.ends).all())
+    assert torch.equal(run.problem.obstacles.points, f.ends)
+    counts = {e.kind: e.data["count"] for e in events}
+    assert counts.get("branch", 0) == len(f) - 10_000
+
+
+def test_every_filament_capped_is_a_still_network_and_the_solve_goes_on():
+    data = quiet_filaments(k_p_max=120.0, k_br_max=1.2)  # growth and branching on: capped ones do neither
+    run = tm.build(tm.Scene.from_dict(data))
+    process = next(p for p in run.processes if p.name == "filaments")
+    process.filaments.status[:] = CAPPED_STATUS
+    process.sync_obstacles(run.problem)
+    sim = tm.Simulation(run, t_end=0.2)
+    sim.step()
+    before = process.filaments.state()
+    record = sim.step()
+    after = process.filaments.state()
+    assert all(torch.equal(before[k], after[k]) for k in before)
+    direction = run.problem.energy.terms["rear"].direction
+    assert direction.tolist() == [0.0, 1.0, 0.0]  # no uncapped filament: omega = 0
+    assert all(math.isfinite(v) for v in record.parts.values())  # (convergence: see docs/hard-cases.md)
+
+
+def test_the_whole_band_s_tethers_break_in_one_step_and_the_run_goes_on():
+    run = tm.build(tm.Scene.from_dict(quiet_filaments()))
+    sim = tm.Simulation(run, t_end=0.3)
+    sim.step()
+    process = next(p for p in run.processes if p.name == "filaments")
+    f = process.filaments
+    run.problem.freeze()
+    _, normals = run.problem.contact_distances()
+    f.status[:] = TETHERED
+    f.ends -= 10.0 * normals  # 11 nm inside: every tether past its cap d_c = F_max / mu_tether = 2 nm
+    process.sync_obstacles(run.problem)
+    record = sim.step()  # the filament step sees mu_tether d = 11 pN > F_max on every one (paper 5.2)
+    assert {"kind": "untether", "count": len(f), "force": len(f), "band": 0} in record.events
+    assert int(f.tethered.sum()) == 0 and int(run.problem.obstacles.tethered.sum()) == 0
+    assert all(math.isfinite(v) for v in record.parts.values()) and record.converged
+    later = sim.step()
+    assert all(math.isfinite(v) for v in later.parts.values())
+    assert not any(e["kind"] in ("untether", "rupture") for e in later.events)

@@ -49,6 +49,14 @@ class RunFolderError(ValueError):
     """A run folder cannot be used as asked: it holds another run, or has no checkpoint to resume."""
 
 
+def exit_code(summary: dict) -> int:
+    """The command line's exit code of a run's summary: 0 done, 3 unconverged steps, 128 + signal when
+    stopped by one (1 when stopped otherwise), as ``torchmembrane run`` documents."""
+    if summary.get("stopped"):
+        return 128 + int(signal.Signals[summary["signal"]]) if summary.get("signal") else 1
+    return 3 if summary.get("unconverged_steps") else 0
+
+
 def scene_hash(scene: Scene | dict) -> str:
     """sha256 of the validated scene's canonical JSON (Scene.to_dict, or such a dict itself; sorted keys)."""
     data = scene if isinstance(scene, dict) else scene.to_dict()

@@ -71,12 +71,16 @@ def _describe_scene(scene, run) -> list[str]:
     """The lines of ``describe`` about the scene: grid, sizes, obstacles, time and solver."""
     m, mem, s = scene.membrane, run.membrane, scene.solver
     order = f", order = {m.order}" if m.rule == "gauss" else ""
-    unknowns = mem.grid.num_control * (1 if s.coordinates == "normal" else 3)
+    unknowns = mem.grid.num_control * (1 if s.coordinates == "normal" else 3) + (s.translate is not None)
+    translation = " + a translation" if s.translate is not None else ""
+    obstacles = (f"{_plural(len(scene.obstacles), 'obstacle')} ({sum(o.tethered for o in scene.obstacles)} tethered)"
+                 if scene.filaments is None else
+                 f"{_plural(scene.filaments.count, 'filament')} at t = 0 ({scene.filaments.placement}), their "
+                 "barbed ends the obstacles")
     lines = [f"  membrane: n1 = {m.n1}, n2 = {m.n2}, x_max = {m.x_max:g} nm, L2 = {m.L2:g} nm, "
              f"rule = {m.rule}, q = {m.q}{order}, dtype = {scene.dtype}",
-             f"  sizes: {mem.grid.num_control} control points ({unknowns} unknowns, {s.coordinates}), "
-             f"{mem.num_points} quadrature points, {_plural(len(scene.obstacles), 'obstacle')} "
-             f"({sum(o.tethered for o in scene.obstacles)} tethered)"]
+             f"  sizes: {mem.grid.num_control} control points ({unknowns} unknowns, {s.coordinates}{translation}), "
+             f"{mem.num_points} quadrature points, {obstacles}"]
     for i, o in enumerate(scene.obstacles):
         motion = "fixed" if o.motion.kind == "fixed" else ", ".join(
             f"from {t:g} s at {list(v)} nm/s" for t, v in zip(o.motion.times, o.motion.velocities))

@@ -307,3 +307,29 @@ def test_the_whole_band_s_tethers_break_in_one_step_and_the_run_goes_on():
     later = sim.step()
     assert all(math.isfinite(v) for v in later.parts.values())
     assert not any(e["kind"] in ("untether", "rupture") for e in later.events)
+
+
+@pytest.mark.parametrize("section, key, value, message", [
+    ("filaments", "k_br_max", -1.0, "filaments.k_br_max"),
+    ("filaments", "branch_angle", 0.0, "filaments.branch_angle"),
+    ("effects", "leading_edge", {"width": 900.0, "kappa_bar": 0.0111}, "effects.leading_edge.width"),
+])
+@pytest.mark.parametrize("command", ["run", "experiment"])
+def test_bad_lamellipodium_input_exits_2_naming_the_parameter_and_writes_nothing(tmp_path, section, key, value,
+                                                                                 message, command):
+    import subprocess
+    import sys
+
+    data = small()
+    data[section][key] = value
+    scene = tmp_path / "bad.toml"
+    scene.write_text(to_toml(data))
+    out = tmp_path / "run"
+    if command == "run":
+        argv = [sys.executable, "-m", "torchmembrane", "run", str(scene), "--out", str(out), "--no-progress"]
+    else:
+        argv = [sys.executable, str(ROOT / "experiments" / "lamellipodium.py"), "--scene", str(scene), "--out",
+                str(out), "--no-progress"]
+    proc = subprocess.run(argv, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 2, proc.stderr
+    assert message in proc.stderr and not out.exists()

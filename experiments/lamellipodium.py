@@ -174,7 +174,7 @@ def plot_fig8(out: Path, shots: dict) -> Path:
 
     fig = Figure(figsize=(5 * len(shots), 9), constrained_layout=True)
     for col, (when, (mesh, ends, starts, status)) in enumerate(shots.items()):
-        for row, view in enumerate(((20, -65), (0, 0))):
+        for row, view in enumerate(((20, -65), (0, 0))):  # a perspective, and the profile seen along x
             ax = fig.add_subplot(2, len(shots), row * len(shots) + col + 1, projection="3d")
             faces = mesh.vertices[mesh.faces]
             face_colors = mesh.visual.vertex_colors[mesh.faces[:, 0]] / 255.0
@@ -191,9 +191,12 @@ def plot_fig8(out: Path, shots: dict) -> Path:
                 getattr(ax, f"set_{axis}lim")(c - span, c + span)
             ax.set_box_aspect((1, 1, 1))
             ax.view_init(*view)
-            ax.set_xlabel("x (nm)")
             ax.set_ylabel("y (nm)")
             ax.set_zlabel("z (nm)")
+            if row == 0:
+                ax.set_xlabel("x (nm)")
+            else:  # seen along x: the profile
+                ax.set_xticks([])
             if row == 0:
                 ax.set_title(f"t = {when:g} s: {int(tethered.sum())} tethered, {int((status == CAPPED).sum())} "
                              f"capped of {len(status)}")

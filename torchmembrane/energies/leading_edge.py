@@ -83,8 +83,10 @@ class _Band(nn.Module):
         return self.mu * integrate(self.density(geometry), self.band_weights(geometry))
 
     def extra_repr(self) -> str:
-        return (f"{self.weight_name}={self.mu}, centre={self.centre}, width={self.width}, "
-                f"kappa_bar={self.kappa_bar}")
+        bar = f", kappa_bar={self.kappa_bar}" if self.reads_kappa_bar else ""
+        return f"{self.weight_name}={self.mu}, centre={self.centre}, width={self.width}{bar}"
+
+    reads_kappa_bar = True
 
 
 class Inextensibility(_Band):
@@ -92,6 +94,7 @@ class Inextensibility(_Band):
 
     weight_name = "mu_inex"
     needs_second_derivatives = False
+    reads_kappa_bar = False
 
     def density(self, geometry: Geometry) -> torch.Tensor:
         return inextensibility_density(geometry.r2)

@@ -333,3 +333,15 @@ def test_bad_lamellipodium_input_exits_2_naming_the_parameter_and_writes_nothing
     proc = subprocess.run(argv, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 2, proc.stderr
     assert message in proc.stderr and not out.exists()
+
+
+@pytest.mark.slow
+def test_a_killed_and_resumed_lamellipodium_repeats_the_uninterrupted_run_bitwise(tmp_path):
+    """SIGKILL mid-run and --resume (tests/test_resume.py's kill_and_resume): the filaments, their generator
+    draws and the membrane come back bit for bit."""
+    from test_resume import kill_and_resume
+
+    data = small(count=16, t_end=0.6)
+    scene = tmp_path / "lam.toml"
+    scene.write_text(to_toml(data))
+    kill_and_resume(scene, tmp_path / "A", tmp_path / "B", done_codes=(0, 3))

@@ -67,14 +67,15 @@ def assert_same(a, b, where: str = "") -> None:
         assert a == b, where
 
 
-def kill_and_resume(scene: Path, a: Path, b: Path, seed: int = 20261216) -> None:
+def kill_and_resume(scene: Path, a: Path, b: Path, seed: int = 20261216, done_codes=(0,)) -> None:
     """Run ``scene`` into ``a``; run it into ``b``, SIGKILL it mid-run, resume it; assert both folders agree bitwise.
 
     The kill comes after a seeded step k at a seeded moment within the next step: mid-step, mid-write
     or between the two renames.  k leaves at least two steps to go, so the kill lands before the run ends.
+    ``done_codes``: the exit codes of a finished run (3 too for a scene whose steps may not all converge).
     """
     done = _run(scene, a)
-    assert done.returncode == 0, done.stderr
+    assert done.returncode in done_codes, done.stderr
     n_steps = len(read_records(a))
     # the wall time of one step, from the commit times of the checkpoints run A kept
     stamps = sorted(checksum.stat().st_mtime for _, checksum in _committed(a))
@@ -102,7 +103,7 @@ def kill_and_resume(scene: Path, a: Path, b: Path, seed: int = 20261216) -> None
     assert not (b / "final_state.pt").exists()
 
     resumed = _run(scene, b, "--resume")
-    assert resumed.returncode == 0, resumed.stderr
+    assert resumed.returncode == done.returncode, resumed.stderr
     # the whole simulation state: control points, obstacles (any number), processes, generator, step, time
     assert_same(torch.load(a / "final_state.pt"), torch.load(b / "final_state.pt"), "final_state")
     assert_same(torch.load(a / "trajectory.pt"), torch.load(b / "trajectory.pt"), "trajectory")

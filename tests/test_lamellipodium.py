@@ -68,6 +68,24 @@ def test_the_filaments_start_in_the_band_inside_the_cell_facing_the_membrane():
     assert bool(process.in_band(problem.contact.params[:, 1]).all())
 
 
+def test_initial_directions_in_the_lamellipodium_plane_face_the_membrane_at_a_uniform_angle():
+    from torchmembrane.filaments.placement import planar_directions
+
+    normals = torch.nn.functional.normalize(torch.randn(20000, 3, generator=torch.Generator().manual_seed(1),
+                                                        dtype=torch.float64), dim=-1)
+    v = planar_directions(normals, torch.Generator().manual_seed(2), (0.0, 0.0, 1.0))
+    assert float(v[:, 2].abs().max()) == 0.0 and torch.allclose(v.norm(dim=-1), torch.ones(20000, dtype=v.dtype))
+    assert bool(((v * normals).sum(-1) >= 0).all())
+    # before the flip the angle is uniform: the folded angle atan2(|y|, |x|) is uniform on [0, pi/2]
+    folded = torch.atan2(v[:, 1].abs(), v[:, 0].abs())
+    counts = torch.histc(folded, bins=9, min=0.0, max=math.pi / 2)
+    expected = 20000 / 9
+    assert float(((counts - expected) ** 2 / expected).sum()) < 27.9  # chi-square, 8 dof, p = 0.0005
+    run = tm.build(tm.Scene.from_dict(small(**{"filaments.direction_plane": [0.0, 0.0, 1.0]})))
+    f = next(p for p in run.processes if p.name == "filaments").filaments
+    assert float(f.directions[:, 2].abs().max()) == 0.0
+
+
 @pytest.mark.parametrize("edit, path, message", [
     (lambda d: d.update(obstacles=[{"position": [0.0, 0.0, 0.0]}]), "filaments", "remove the [[obstacles]]"),
     (lambda d: d["filaments"].update(f_max=3.0), "filaments.f_max", "must equal effects.tether.f_max = 2 pN"),

@@ -14,8 +14,24 @@ def hemisphere_directions(normals: torch.Tensor, generator: torch.Generator) -> 
     return torch.where(flip, -v, v)
 
 
+def planar_directions(normals: torch.Tensor, generator: torch.Generator, plane_normal=(0.0, 0.0, 1.0)) -> torch.Tensor:
+    """(K, 3) unit vectors in the plane normal to ``plane_normal``, of uniform angle, on the side f . n >= 0."""
+    p = torch.as_tensor(plane_normal, dtype=normals.dtype, device=normals.device)
+    p = p / torch.linalg.vector_norm(p)
+    helper = torch.tensor([1.0, 0.0, 0.0], dtype=normals.dtype, device=normals.device)
+    if float(torch.linalg.vector_norm(torch.linalg.cross(p, helper))) < 1e-6:
+        helper = torch.tensor([0.0, 1.0, 0.0], dtype=normals.dtype, device=normals.device)
+    e1 = torch.linalg.cross(p, helper)
+    e1 = e1 / torch.linalg.vector_norm(e1)
+    e2 = torch.linalg.cross(p, e1)
+    phi = 2 * torch.pi * torch.rand(normals.shape[0], generator=generator, dtype=normals.dtype, device=normals.device)
+    v = torch.cos(phi)[:, None] * e1 + torch.sin(phi)[:, None] * e2  # (K, 3)
+    flip = (v * normals).sum(-1, keepdim=True) < 0
+    return torch.where(flip, -v, v)
+
+
 def place_filaments(geometry, count: int, depth: float, generator: torch.Generator,
-                    band: tuple[float, float] | None = None) -> Filaments:
+                    band: tuple[float, float] | None = None, plane=None) -> Filaments:
     """``count`` untethered filaments at random points of ``geometry`` (by area), ``depth`` nm inside.
 
     Args:
@@ -24,6 +40,8 @@ def place_filaments(geometry, count: int, depth: float, generator: torch.Generat
         depth: distance inside the cell (along -n), nm, >= 0.
         generator: the run's generator (the only source of randomness).
         band: (centre, width) in s2: only points with |s2 - centre| <= width/2; None: anywhere.
+        plane: the normal (3,) of a plane the directions lie in (uniform angle in it, facing the
+            membrane); None: uniform on the half sphere facing the membrane.
     """
     if count < 1:
         raise ValueError(f"count must be >= 1, got {count}")
@@ -36,5 +54,7 @@ def place_filaments(geometry, count: int, depth: float, generator: torch.Generat
     pick = torch.multinomial(weights, count, replacement=True, generator=generator)  # (K,)
     normals = geometry.normals[pick]
     ends = geometry.points[pick] - depth * normals
-    return Filaments(ends, hemisphere_directions(normals, generator), torch.full((count,), UNTETHERED),
+    directions = hemisphere_directions(normals, generator) if plane is None else \
+        planar_directions(normals, generator, plane)
+    return Filaments(ends, directions, torch.full((count,), UNTETHERED),
                      dtype=geometry.points.dtype, device=geometry.points.device)

@@ -9,9 +9,11 @@ can grow into the membrane.
 """
 from __future__ import annotations
 
-from pydantic import Field
+from typing import Optional
 
-from ..config import Count, Flag, NonNegative, choice
+from pydantic import Field, field_validator
+
+from ..config import Count, Flag, NonNegative, Vector3, choice
 from .config import ActinConfig
 
 PLACEMENTS = ("surface", "band")
@@ -25,8 +27,19 @@ class FilamentsConfig(ActinConfig):
     placement: choice(*PLACEMENTS) = Field("surface", description=(
         'where the barbed ends start: "surface" (anywhere on the membrane, by area) or "band" (in the '
         "leading-edge band only)"))
+    direction_plane: Optional[Vector3] = Field(None, description=(
+        "the normal of a plane the initial directions lie in, e.g. [0, 0, 1] for the lamellipodium's x-y plane "
+        "(a uniform angle in it, on the side facing the membrane); unset: uniform on the half sphere facing the "
+        "membrane"))
     depth: NonNegative = Field(1.0, description="how far inside the cell the barbed ends start, along the "
                                                 "membrane normal, nm")
     steer_rear: Flag = Field(True, description="set the rear boundary's direction d = (0, cos w, sin w) from the "
                                                "mean azimuth w of the uncapped filaments (paper eq. 9) before "
                                                "every solve, when [effects.rear] is on")
+
+    @field_validator("direction_plane")
+    @classmethod
+    def _plane(cls, value):
+        if value is not None and not any(value):
+            raise ValueError("must be a non-zero vector, got [0, 0, 0]")
+        return value

@@ -116,7 +116,8 @@ def _filaments(scene: Scene, geometry, generator: torch.Generator):
         return None, None
     edge = scene.effects.leading_edge if "leading_edge" in scene.effects.active else None
     band = None if edge is None else (edge.band_centre(scene.membrane.L2), edge.width)
-    filaments = place_filaments(geometry, cfg.count, cfg.depth, generator, band if cfg.placement == "band" else None)
+    filaments = place_filaments(geometry, cfg.count, cfg.depth, generator, band if cfg.placement == "band" else None,
+                                plane=cfg.direction_plane)
     process = FilamentProcess(filaments, cfg, scene.membrane.x_max, band, band_width=scene.membrane.L2
                               if band is None else None, steer_rear=cfg.steer_rear)
     obstacles = Obstacles(filaments.ends, filaments.tethered, ids=filaments.ids, dtype=geometry.points.dtype,

@@ -104,7 +104,9 @@ def test_inconsistent_filament_scenes_are_refused_by_name(edit, path, message):
 
 
 def test_a_step_moves_the_filaments_the_obstacles_follow_and_the_rear_turns_with_them():
-    run = tm.build(tm.Scene.from_dict(small()))
+    data = small(**{"filaments.steer_rear": True, "filaments.direction_plane": None})
+    del data["filaments"]["direction_plane"]
+    run = tm.build(tm.Scene.from_dict(data))
     sim = tm.Simulation(run, t_end=0.2)
     sim.step()  # the relaxation
     f = next(p for p in run.processes if p.name == "filaments").filaments
@@ -117,6 +119,15 @@ def test_a_step_moves_the_filaments_the_obstacles_follow_and_the_rear_turns_with
     direction = run.problem.energy.terms["rear"].direction
     assert torch.allclose(direction, torch.tensor([0.0, math.cos(omega), math.sin(omega)], dtype=direction.dtype))
     assert any(e["kind"] in ("tether", "cap", "branch") for e in record.events)
+    assert abs(omega) > 1e-3  # random directions off the plane: the rear did turn
+
+
+def test_without_steering_the_rear_keeps_its_direction():
+    run = tm.build(tm.Scene.from_dict(small()))  # the shipped scene: steer_rear = false
+    sim = tm.Simulation(run, t_end=0.2)
+    sim.step()
+    sim.step()
+    assert run.problem.energy.terms["rear"].direction.tolist() == [0.0, 1.0, 0.0]
 
 
 def test_a_rupture_by_the_tether_effect_untethers_its_filament():

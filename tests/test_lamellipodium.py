@@ -184,11 +184,14 @@ def test_the_translation_unknown_has_the_right_gradient_and_newton_inverse():
         return functional_call(problem, {"membrane.control_points": x}, ())[0]
 
     u0 = torch.zeros_like(coords.u)
-    eps = 1e-4
+    eps = 1e-3
     e = torch.zeros_like(u0)
     e[-1] = eps
-    fd = (energy(u0 + e) - energy(u0 - e)) / (2 * eps)
-    assert float(g[-1]) == pytest.approx(float(fd), rel=1e-6, abs=1e-8)
+    fd = (energy(u0 + e) - energy(u0 - e)) / (2 * eps)  # central differences: O(eps^2) of the curvature
+    assert float(g[-1]) == pytest.approx(float(fd), rel=1e-5)
+    u1 = u0.clone().requires_grad_(True)
+    (exact,) = torch.autograd.grad(energy(u1), u1)  # the chain rule through the test's own X(u)
+    assert torch.allclose(g, exact, rtol=1e-10, atol=1e-12)
     hessian = torch.autograd.functional.hessian(energy, u0, vectorize=True)
     apply = coords.newton_inverse(problem, shift=1e-12)
     v = torch.randn(u0.shape, generator=torch.Generator().manual_seed(0), dtype=u0.dtype)
@@ -196,6 +199,37 @@ def test_the_translation_unknown_has_the_right_gradient_and_newton_inverse():
     # without P_sym (left out of the Hessian) and the shift, H mine = v
     exact = torch.linalg.solve(hessian, v)
     assert float(torch.linalg.vector_norm(mine - exact) / torch.linalg.vector_norm(exact)) < 1e-3
+
+
+def test_the_rotation_unknown_has_the_right_gradient_and_newton_inverse():
+    run = tm.build(tm.Scene.from_dict(small()))
+    sim = tm.Simulation(run, t_end=0.2)
+    sim.step()
+    problem = run.problem
+    problem.freeze()
+    coords = TranslatingNormalCoordinates(problem.membrane, (0.0, 1.0, 0.0), rotation_axis=(1.0, 0.0, 0.0))
+    coords.closure(problem.closure)
+    g = coords.u.grad.clone()
+    base, nu = coords.base.clone(), coords.normals.clone()
+    centre = base.reshape(-1, 3).mean(0)
+    spin = torch.linalg.cross(torch.tensor([1.0, 0.0, 0.0], dtype=base.dtype).expand_as(base), base - centre, dim=-1)
+
+    def energy(u):
+        x = base + u[:-2].reshape(base.shape[:-1])[..., None] * nu + u[-2] * torch.tensor([0.0, 1.0, 0.0],
+                                                                                           dtype=base.dtype)
+        x = x + u[-1] * spin  # a x (X - c): a small rotation about x through the centroid
+        return functional_call(problem, {"membrane.control_points": x}, ())[0]
+
+    u0 = torch.zeros_like(coords.u).requires_grad_(True)
+    (exact,) = torch.autograd.grad(energy(u0), u0)
+    assert torch.allclose(g, exact, rtol=1e-10, atol=1e-12) and float(g[-1].abs()) > 0
+    hessian = torch.autograd.functional.hessian(energy, u0.detach(), vectorize=True)
+    apply = coords.newton_inverse(problem, shift=1e-12)
+    v = torch.randn(u0.shape, generator=torch.Generator().manual_seed(0), dtype=u0.dtype)
+    reference = torch.linalg.solve(hessian, v)
+    assert float(torch.linalg.vector_norm(apply(v) - reference) / torch.linalg.vector_norm(reference)) < 1e-3
+    with pytest.raises(tm.SceneError, match="rotate: needs translate"):
+        tm.Scene.from_dict(small(**{"solver.rotate": [1.0, 0.0, 0.0], "solver.translate": None}))
 
 
 def test_the_measures_of_a_circular_hairpin_are_its_radius_front_and_curvature():

@@ -129,33 +129,40 @@ class NormalCoordinates(nn.Module):
 
 
 class TranslatingNormalCoordinates(NormalCoordinates):
-    """Normal displacements plus one rigid translation of the whole membrane along a unit vector t:
+    """Normal displacements plus rigid modes of the whole membrane: a translation along a unit t and,
+    optionally, a (linearized) rotation about an axis a through the centroid c of the base control points:
 
-        X_j = X_j^base + w_j nu_j + tau t,          unknowns u = (w, tau): (C + 1,)
+        X_j = X_j^base + w_j nu_j + tau t + theta a x (X_j^base - c),      unknowns u = (w, tau[, theta])
 
     With normal displacements alone the rear boundary can move only along its normal, so a
     lamellipodium pushed at its front cannot advance: its flat sheets would have to stretch
     (docs/model.md, "protrusion").  The paper's rear condition r . d = c leaves c free; tau is
-    that freedom.  The gradient is dE/dtau = t . sum_j dE/dX_j.  The Newton step solves the
-    bordered system [[A, b], [b^T, c]] by the Schur complement, with A the exact Hessian in w
-    (QuasistaticProblem.exact_hessian) and the border (b, c) = (V^T H_X t, t^T H_X t) from one
-    Hessian-vector product of the whole energy (:meth:`newton_inverse`).
+    that freedom, and theta lets the rear plane turn with d(t) (eq. 9).  The gradient of a mode
+    field M (C, 3) is dE/du_M = sum_j M_j . dE/dX_j.  The Newton step solves the bordered system
+    [[A, B], [B^T, K]] by the Schur complement, with A the exact Hessian in w
+    (QuasistaticProblem.exact_hessian) and the border (B, K) = (V^T H_X M, M^T H_X M) from one
+    Hessian-vector product of the whole energy per mode (:meth:`newton_inverse`).  The modes are
+    linear in u, so this Hessian in u is exact.
 
     Args:
         membrane: the membrane whose control points it drives.
         direction: t (3,), normalized here; the protrusion direction (the rear boundary's d).
+        rotation_axis: a (3,), normalized here, or None for no rotation.
     """
 
-    def __init__(self, membrane: Membrane, direction):
+    def __init__(self, membrane: Membrane, direction, rotation_axis=None):
         nn.Module.__init__(self)
         self.membrane = membrane
         x = membrane.control_points
-        t = torch.as_tensor(direction, dtype=x.dtype, device=x.device)
-        if t.shape != (3,) or not bool(torch.isfinite(t).all()) or float(torch.linalg.vector_norm(t)) == 0:
-            raise ValueError(f"direction must be a finite non-zero 3-vector, got {direction!r}")
-        self.register_buffer("direction", t / torch.linalg.vector_norm(t))
+        vectors = [_unit_vector("direction", direction, x)]
+        if rotation_axis is not None:
+            vectors.append(_unit_vector("rotation_axis", rotation_axis, x))
+        self.register_buffer("direction", vectors[0])
+        self.register_buffer("axis", vectors[1] if len(vectors) > 1 else torch.zeros_like(vectors[0]))
+        self.rotates = rotation_axis is not None
         self.shape = tuple(x.shape[:-1])
-        self.u = nn.Parameter(torch.zeros(math.prod(self.shape) + 1, dtype=x.dtype, device=x.device))
+        self.modes = 2 if self.rotates else 1
+        self.u = nn.Parameter(torch.zeros(math.prod(self.shape) + self.modes, dtype=x.dtype, device=x.device))
         self.register_buffer("base", x.detach().clone())
         self.register_buffer("normals", torch.zeros_like(x))
         self.rebase()
@@ -167,60 +174,94 @@ class TranslatingNormalCoordinates(NormalCoordinates):
     @property
     def w(self) -> torch.Tensor:
         """(n1 - 1, n2 + 2) the normal displacements, a view of the unknowns."""
-        return self.u[:-1].view(self.shape)
+        return self.u[:-self.modes].view(self.shape)
 
     @property
     def tau(self) -> torch.Tensor:
         """() the translation along t, nm."""
-        return self.u[-1]
+        return self.u[-self.modes]
+
+    def fields(self) -> torch.Tensor:
+        """(modes, n1 - 1, n2 + 2, 3) the rigid mode fields M: t, then a x (X^base - c)."""
+        out = [self.direction.expand_as(self.base)]
+        if self.rotates:
+            centre = self.base.reshape(-1, 3).mean(0)
+            out.append(torch.linalg.cross(self.axis.expand_as(self.base), self.base - centre, dim=-1))
+        return torch.stack(out)
 
     @torch.no_grad()
     def rebase(self) -> None:
         self.base.copy_(self.membrane.control_points)
         self.normals.copy_(control_point_normals(self.membrane))
+        self._fields = self.fields()
         self.u.zero_()
 
     @torch.no_grad()
     def apply(self) -> None:
-        self.membrane.control_points.copy_(self.base + self.w[..., None] * self.normals + self.tau * self.direction)
+        rigid = torch.einsum("k,kabc->abc", self.u[-self.modes:], self._fields)
+        self.membrane.control_points.copy_(self.base + self.w[..., None] * self.normals + rigid)
 
     def closure(self, inner):
-        """Apply u, run ``inner`` and set u.grad = (nu . dE/dX, t . sum_j dE/dX_j)."""
+        """Apply u, run ``inner`` and set u.grad = (nu . dE/dX, M_k . dE/dX for every mode k)."""
         self.apply()
         out = inner()
         grad = self.membrane.control_points.grad
         if grad is None:
             self.u.grad = torch.zeros_like(self.u)
         else:
-            self.u.grad = torch.cat([(grad * self.normals).sum(-1).reshape(-1), (grad.sum((0, 1)) @ self.direction)[None]])
+            modes = (self._fields * grad).sum((1, 2, 3))
+            self.u.grad = torch.cat([(grad * self.normals).sum(-1).reshape(-1), modes])
         return out
 
     def translation_column(self, problem) -> tuple[torch.Tensor, torch.Tensor]:
-        """(b, c): V^T H_X t (C,) and t^T H_X t (), from one Hessian-vector product at the current shape."""
+        """(B, K): V^T H_X M (C, modes) and M^T H_X M (modes, modes), one Hessian-vector product per mode."""
         x = self.membrane.control_points
         self.apply()
         total, _ = problem()
         (grad,) = torch.autograd.grad(total, x, create_graph=True)
-        (hv,) = torch.autograd.grad((grad * self.direction).sum(), x)  # H_X t, (n1 - 1, n2 + 2, 3)
-        return (hv * self.normals).sum(-1).reshape(-1).detach(), (hv.sum((0, 1)) @ self.direction).detach()
+        columns, block = [], []
+        for k, field in enumerate(self._fields):
+            (hv,) = torch.autograd.grad((grad * field).sum(), x, retain_graph=k + 1 < self.modes)  # H_X M_k
+            columns.append((hv * self.normals).sum(-1).reshape(-1))
+            block.append((self._fields * hv).sum((1, 2, 3)))
+        border = torch.stack(columns, 1).detach()
+        k_block = torch.stack(block, 1).detach()
+        return border, 0.5 * (k_block + k_block.T)
 
     def newton_inverse(self, problem, shift: float):
         """``apply(g) = H^-1 g`` for the bordered Hessian in u (see the class docstring).
 
         A is shifted as the solver shifts it (``shift`` of its mean diagonal, more until definite);
-        the Schur complement s = c - b^T A^-1 b is kept at least ``shift`` times |c| + the mean
-        diagonal, so that a translation nothing resists (no contact) stays a bounded step.
+        the Schur complement S = K - B^T A^-1 B gets ``shift`` times (|diag K| + the mean diagonal of A)
+        added, then more until it is positive definite, so that a rigid mode nothing resists (no
+        contact) stays a bounded step.
         """
         solve_w = problem.exact_hessian(self.directions(), self.reduction()).factorize(self.w, shift=shift)
-        b, c = self.translation_column(problem)
-        ab = solve_w(b)  # A^-1 b
+        border, k_block = self.translation_column(problem)
+        a_inv_b = torch.stack([solve_w(border[:, k]) for k in range(self.modes)], 1)  # A^-1 B, (C, modes)
         scale = float(solve_w.matrix.diagonal().mean())
-        schur = max(float(c - b @ ab), shift * (abs(float(c)) + scale))
+        schur = k_block - border.T @ a_inv_b
+        schur = 0.5 * (schur + schur.T)
+        lift = shift * (k_block.diagonal().abs() + scale)
+        while True:
+            candidate = schur + torch.diag(lift)
+            if bool((torch.linalg.eigvalsh(candidate) > 0).all()):
+                break
+            lift = lift * 10
+        schur_inv = torch.linalg.inv(candidate)
 
         def apply(g: torch.Tensor) -> torch.Tensor:
             g = g.reshape(-1)
-            ag = solve_w(g[:-1])
-            y = (g[-1] - b @ ag) / schur
-            return torch.cat([ag - ab * y, y.reshape(1)])
+            ag = solve_w(g[:-self.modes])
+            y = schur_inv @ (g[-self.modes:] - border.T @ ag)
+            return torch.cat([ag - a_inv_b @ y, y])
 
         return apply
+
+
+def _unit_vector(name: str, value, like: torch.Tensor) -> torch.Tensor:
+    """``value`` as a unit (3,) tensor on ``like``'s device and dtype (ValueError naming ``name`` if it cannot be)."""
+    t = torch.as_tensor(value, dtype=like.dtype, device=like.device)
+    if t.shape != (3,) or not bool(torch.isfinite(t).all()) or float(torch.linalg.vector_norm(t)) == 0:
+        raise ValueError(f"{name} must be a finite non-zero 3-vector, got {value!r}")
+    return t / torch.linalg.vector_norm(t)

@@ -280,6 +280,10 @@ class SolverConfig(Config):
         "with method = \"newton\" and coordinates = \"normal\": a rigid translation of the whole membrane along "
         "this direction is one more unknown (simulation.coordinates.TranslatingNormalCoordinates), so that the "
         "rear boundary can follow a protruding front; unset: none"))
+    rotate: Optional[Vector3] = Field(None, description=(
+        "with translate: a rigid rotation of the whole membrane about this axis through the centroid of its "
+        "control points is one more unknown, so that the rear plane can turn with the filaments (eq. 9); unset: "
+        "none"))
     reparametrize: Flag = Field(False, description="before every time step, move the parametrization towards "
                                                    "the initial one, keeping the shape")
     reparametrize_target: choice(*REPARAMETRIZE_TARGETS) = Field("metric", description=(
@@ -296,6 +300,11 @@ class SolverConfig(Config):
             if self.method != "newton" or self.coordinates != "normal":
                 raise field_error("translate", 'needs method = "newton" and coordinates = "normal", got '
                                                f'method = "{self.method}", coordinates = "{self.coordinates}"')
+        if self.rotate is not None:
+            if self.translate is None:
+                raise field_error("rotate", "needs translate (the rigid modes come together)")
+            if not any(self.rotate):
+                raise field_error("rotate", "must be a non-zero vector, got [0, 0, 0]")
         return self
 
 

@@ -80,6 +80,16 @@ Flag = Annotated[bool, Strict()]
 Vector3 = Annotated[tuple[Number, ...], AfterValidator(_three)]
 
 
+def _non_zero(value: tuple) -> tuple:
+    if not any(value):
+        raise PydanticCustomError("zero_vector", "{reason}", {"reason": "must be a non-zero vector, got [0, 0, 0]"})
+    return value
+
+
+#: a direction: three numbers, not all zero (normalised where it is used)
+Direction = Annotated[tuple[Number, ...], AfterValidator(_three), AfterValidator(_non_zero)]
+
+
 def choice(*options: str):
     """A string field that must be one of ``options``."""
     listed = ", ".join(map(repr, options))

@@ -4,9 +4,9 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse
 import torch
-from pydantic import Field, field_validator
+from pydantic import Field
 
-from ..config import Config, Positive, Vector3
+from ..config import Config, Direction, Positive
 from ..energies import RearBoundary
 from ..geometry.basis import point_basis
 from ..optim.preconditioner import point_gram
@@ -19,15 +19,9 @@ class RearConfig(Config):
     mu_rear: Positive = Field(description="weight of the penalty mu_rear int (r . d - mean)^2 ds holding both "
                                           "rear lines (s2 = 0 and s2 = L2) in one plane normal to d, pN/nm^2 "
                                           "(Table 1: 1e2)")
-    direction: Vector3 = Field((0.0, 1.0, 0.0), description="the normal d of that plane, non-zero (normalised "
+    direction: Direction = Field((0.0, 1.0, 0.0), description="the normal d of that plane, non-zero (normalised "
                                                               "when used)")
 
-    @field_validator("direction")
-    @classmethod
-    def _non_zero(cls, value):
-        if not any(value):
-            raise ValueError("must be a non-zero vector, got [0, 0, 0]")
-        return value
 
 
 @register_effect

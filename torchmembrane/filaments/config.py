@@ -9,9 +9,9 @@ from __future__ import annotations
 import math
 from typing import Annotated
 
-from pydantic import Field, Strict, field_validator
+from pydantic import Field, Strict
 
-from ..config import Config, NonNegative, Positive, Vector3
+from ..config import Config, Direction, NonNegative, Positive
 
 OpenAngle = Annotated[float, Strict(), Field(gt=0, lt=180)]
 HalfAngle = Annotated[float, Strict(), Field(ge=0, le=90)]
@@ -58,7 +58,7 @@ class ActinConfig(Config):
                                                                   "activated by WAVE at the membrane)")
     branch_angle: OpenAngle = Field(70.0, description="angle between mother and daughter, degrees in (0, 180) "
                                                       "(Arp2/3: Schaus et al., PNAS 2007; Mueller et al., Cell 2017)")
-    branch_plane: Vector3 | None = Field(None, description="normal of a plane the branches keep to (e.g. [0, 0, 1] "
+    branch_plane: Direction | None = Field(None, description="normal of a plane the branches keep to (e.g. [0, 0, 1] "
                                                            "for the lamellipodium's x-y plane); None: uniform "
                                                            "azimuth (estimate)")
     branch_spread: HalfAngle = Field(90.0, description="with branch_plane: the azimuth's half-width about the "
@@ -67,13 +67,6 @@ class ActinConfig(Config):
                                              "Arp2/3 activator's tether in Schaus & Borisy 2008)")
     substep_limit: Positive = Field(0.1, description="largest rate x sub-step for any event, dimensionless "
                                                      "(the sources' rate x dt <= 0.1)")
-
-    @field_validator("branch_plane")
-    @classmethod
-    def _nonzero(cls, value):
-        if value is not None and not any(value):
-            raise ValueError("must be a non-zero vector, got [0, 0, 0]")
-        return value
 
     @property
     def gamma(self) -> float:

@@ -11,9 +11,9 @@ from __future__ import annotations
 
 from typing import Optional
 
-from pydantic import Field, field_validator
+from pydantic import Field
 
-from ..config import Count, Flag, NonNegative, Vector3, choice
+from ..config import Count, Direction, Flag, NonNegative, choice
 from .config import ActinConfig
 
 PLACEMENTS = ("surface", "band")
@@ -27,7 +27,7 @@ class FilamentsConfig(ActinConfig):
     placement: choice(*PLACEMENTS) = Field("surface", description=(
         'where the barbed ends start: "surface" (anywhere on the membrane, by area) or "band" (in the '
         "leading-edge band only)"))
-    direction_plane: Optional[Vector3] = Field(None, description=(
+    direction_plane: Optional[Direction] = Field(None, description=(
         "the normal of a plane the initial directions lie in, e.g. [0, 0, 1] for the lamellipodium's x-y plane "
         "(a uniform angle in it, on the side facing the membrane); unset: uniform on the half sphere facing the "
         "membrane"))
@@ -36,10 +36,3 @@ class FilamentsConfig(ActinConfig):
     steer_rear: Flag = Field(True, description="set the rear boundary's direction d = (0, cos w, sin w) from the "
                                                "mean azimuth w of the uncapped filaments (paper eq. 9) before "
                                                "every solve, when [effects.rear] is on")
-
-    @field_validator("direction_plane")
-    @classmethod
-    def _plane(cls, value):
-        if value is not None and not any(value):
-            raise ValueError("must be a non-zero vector, got [0, 0, 0]")
-        return value

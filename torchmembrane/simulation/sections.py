@@ -11,7 +11,8 @@ from typing import Annotated, ClassVar, Optional
 import torch
 from pydantic import Field, model_validator
 
-from ..config import Config, Count, Flag, Integer, NonNegative, Number, Positive, Vector3, choice, field_error
+from ..config import (Config, Count, Direction, Flag, Integer, NonNegative, Number, Positive, Vector3, choice,
+                      field_error)
 from ..filaments.scene import FilamentsConfig  # noqa: F401 (the [filaments] table, re-exported)
 from ..geometry.basis import MIN_N1, MIN_N2
 from ..geometry.quadrature import RULES
@@ -276,11 +277,11 @@ class SolverConfig(Config):
     coordinates: choice("control_points", "normal") = Field("control_points", description=(
         'the unknowns: "control_points" (free xyz of the control points, the paper\'s) or "normal" '
         "(normal displacements of the control points)"))
-    translate: Optional[Vector3] = Field(None, description=(
+    translate: Optional[Direction] = Field(None, description=(
         "with method = \"newton\" and coordinates = \"normal\": a rigid translation of the whole membrane along "
         "this direction is one more unknown (simulation.coordinates.TranslatingNormalCoordinates), so that the "
         "rear boundary can follow a protruding front; unset: none"))
-    rotate: Optional[Vector3] = Field(None, description=(
+    rotate: Optional[Direction] = Field(None, description=(
         "with translate: a rigid rotation of the whole membrane about this axis through the centroid of its "
         "control points is one more unknown, so that the rear plane can turn with the filaments (eq. 9); unset: "
         "none"))
@@ -295,16 +296,12 @@ class SolverConfig(Config):
     @model_validator(mode="after")
     def _translation(self):
         if self.translate is not None:
-            if not any(self.translate):
-                raise field_error("translate", "must be a non-zero vector, got [0, 0, 0]")
             if self.method != "newton" or self.coordinates != "normal":
                 raise field_error("translate", 'needs method = "newton" and coordinates = "normal", got '
                                                f'method = "{self.method}", coordinates = "{self.coordinates}"')
         if self.rotate is not None:
             if self.translate is None:
                 raise field_error("rotate", "needs translate (the rigid modes come together)")
-            if not any(self.rotate):
-                raise field_error("rotate", "must be a non-zero vector, got [0, 0, 0]")
         return self
 
 

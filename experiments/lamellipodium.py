@@ -72,9 +72,8 @@ def snapshot_times(times: list[float]) -> list[float]:
     return [min(times, key=lambda t: abs(t - w)) for w in wanted]
 
 
-def measure(out: Path, scene: Scene, behind: float) -> dict:
-    """The lists of summary.json (see the module docstring)."""
-    states = filament_states(out)
+def measure(out: Path, states: list[dict], behind: float) -> dict:
+    """The lists of summary.json (see the module docstring) from the run folder and its filament states."""
     series = {k: [] for k in ("time", "front", "thickness", "leading_edge_curvature", "n_tethered",
                               "n_untethered", "n_capped")}
     for index, state in enumerate(states):
@@ -150,9 +149,8 @@ def _band_mask(membrane, mesh_params: np.ndarray, scene: Scene) -> np.ndarray:
     return np.abs(mesh_params[:, 1] - centre) <= edge.width / 2
 
 
-def snapshot_meshes(out: Path, scene: Scene, series: dict) -> dict:
+def snapshot_meshes(out: Path, scene: Scene, series: dict, states: list[dict]) -> dict:
     """For t = 0 and the snapshot times: (membrane mesh with the band coloured, ends, starts, status)."""
-    states = filament_states(out)
     shots = {}
     for when in [series["time"][0]] + snapshot_times(series["time"]):
         index = series["time"].index(when)
@@ -275,14 +273,15 @@ def main(argv=None) -> dict:
             print(f"stopped at step {summary['step']}; rerun with --resume to continue", file=sys.stderr)
             return summary
         render(args.out)
-        series = measure(args.out, scene, args.behind)
+        states = filament_states(args.out)  # read once: every recorded step's filament buffers
+        series = measure(args.out, states, args.behind)
         summary.update(series)
         plot_series(args.out, series)
         plot_orientations(args.out, series["orientation_hist"])
-        shots = snapshot_meshes(args.out, scene, series)
+        shots = snapshot_meshes(args.out, scene, series, states)
         plot_fig8(args.out, shots)
         save_meshes(args.out, shots)
-        write_tensorboard(args.out, series, filament_states(args.out))
+        write_tensorboard(args.out, series, states)
         write_json_atomic(args.out / "summary.json", summary)
     finally:
         torch.set_num_threads(previous)

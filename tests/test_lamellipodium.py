@@ -168,12 +168,17 @@ def test_a_seed_repeats_the_run_and_a_restored_state_repeats_it_bitwise():
     assert not torch.equal(c.processes["filaments"]["directions"][:16], a.processes["filaments"]["directions"][:16])
 
 
-def test_the_translation_unknown_has_the_right_gradient_and_newton_inverse():
+@pytest.fixture()
+def relaxed_problem():
+    """The small scene's problem after its relaxation, frozen."""
     run = tm.build(tm.Scene.from_dict(small()))
-    sim = tm.Simulation(run, t_end=0.2)
-    sim.step()
-    problem = run.problem
-    problem.freeze()
+    tm.Simulation(run, t_end=0.2).step()
+    run.problem.freeze()
+    return run.problem
+
+
+def test_the_translation_unknown_has_the_right_gradient_and_newton_inverse(relaxed_problem):
+    problem = relaxed_problem
     coords = TranslatingNormalCoordinates(problem.membrane, (0.0, 1.0, 0.0))
     coords.closure(problem.closure)
     g = coords.u.grad.clone()
@@ -201,12 +206,8 @@ def test_the_translation_unknown_has_the_right_gradient_and_newton_inverse():
     assert float(torch.linalg.vector_norm(mine - exact) / torch.linalg.vector_norm(exact)) < 1e-3
 
 
-def test_the_rotation_unknown_has_the_right_gradient_and_newton_inverse():
-    run = tm.build(tm.Scene.from_dict(small()))
-    sim = tm.Simulation(run, t_end=0.2)
-    sim.step()
-    problem = run.problem
-    problem.freeze()
+def test_the_rotation_unknown_has_the_right_gradient_and_newton_inverse(relaxed_problem):
+    problem = relaxed_problem
     coords = TranslatingNormalCoordinates(problem.membrane, (0.0, 1.0, 0.0), rotation_axis=(1.0, 0.0, 0.0))
     coords.closure(problem.closure)
     g = coords.u.grad.clone()

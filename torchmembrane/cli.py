@@ -135,7 +135,7 @@ def _run(args) -> int:
     import torch
 
     from .io.render import render
-    from .simulation.runner import run_scene
+    from .simulation.runner import exit_code, run_scene
 
     scene = _load(args.scene)  # validated before anything is written
     device = _device(args.device)
@@ -147,7 +147,7 @@ def _run(args) -> int:
         print(f"stopped by {summary['signal']} after step {summary['step']} (t = {summary['time']:g} s), "
               f"checkpointed; continue with: torchmembrane run {args.scene} --out {args.out} --resume",
               file=sys.stderr)
-        return 128 + int(signal.Signals[summary["signal"]]) if summary["signal"] else EXIT_FAILED
+        return exit_code(summary)
     if scene.output.figures:
         render(args.out)
     print(json.dumps(summary, indent=2))
@@ -155,8 +155,7 @@ def _run(args) -> int:
     if bad:
         print(f"error: {len(bad)} of {summary['steps']} steps did not converge: steps {bad} "
               f"(records.jsonl has each step's reason); the results are in {args.out}", file=sys.stderr)
-        return EXIT_UNCONVERGED
-    return 0
+    return exit_code(summary)
 
 
 def _sweep(args) -> int:

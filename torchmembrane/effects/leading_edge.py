@@ -7,7 +7,7 @@ from pydantic import Field
 
 from ..config import Config, Positive, field_error
 from ..energies.leading_edge import EdgeBending, EdgeCurvature, EdgeSymmetry, Inextensibility
-from .base import Effect, HessianShare, register_effect
+from .base import Effect, register_effect
 
 #: k_B T at 300 K, pN nm (lamellipodium-sources.md)
 KBT = 4.11
@@ -80,10 +80,5 @@ class LeadingEdgeEffect(Effect):
         }
 
     def local_terms(self):
+        """The band terms (their exact blocks enter the Hessian); P_sym is left out (the class docstring)."""
         return [self.terms[name] for name in ("le_inex", "le_bend", "le_curv")]
-
-    def hessian(self, problem) -> HessianShare | None:
-        return None
-
-    def exact_hessian(self, problem) -> HessianShare | None:
-        return None  # the band terms are in local_terms(); P_sym is left out (see the class docstring)

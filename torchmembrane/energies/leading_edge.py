@@ -116,7 +116,7 @@ class EdgeCurvature(_Band):
     weight_name = "mu_curv"
 
     def density(self, geometry: Geometry) -> torch.Tensor:
-        return curvature_deviation_density(torch.maximum(geometry.k1, geometry.k2), self.kappa_bar)
+        return curvature_deviation_density(geometry.k2, self.kappa_bar)  # k1 <= k2: k2 is the larger
 
 
 def line_key(centre: float) -> str:

@@ -28,7 +28,7 @@ class FilamentProcess(Process):
         config: the actin parameters.
         x_max: the period in x, nm.
         band: (centre, width) of the leading-edge band in s2 (nm), or None: the whole membrane.
-        band_width: L (nm) in the branching rate; default the band's width.
+        band_width: L (nm) in the branching rate (the band's width, or L2 without a band).
         steer_rear: set the rear term's direction from the mean azimuth (paper eq. 9) every step.
     """
 
@@ -37,15 +37,13 @@ class FilamentProcess(Process):
     order = 40  # after the re-parametrization (10) and the predictors (20, 25)
 
     def __init__(self, filaments: Filaments, config: ActinConfig, x_max: float, band: tuple[float, float] | None,
-                 band_width: float | None = None, steer_rear: bool = True):
+                 band_width: float, steer_rear: bool = True):
         super().__init__()
         self.filaments = filaments
         self.config = config
         self.x_max = float(x_max)
         self.band = band
-        if band_width is None and band is None:
-            raise ValueError("band_width is needed when there is no band")
-        self.band_width = float(band[1] if band_width is None else band_width)
+        self.band_width = float(band_width)
         self.steer_rear = steer_rear
 
     def in_band(self, s2: torch.Tensor) -> torch.Tensor:

@@ -118,8 +118,8 @@ def _filaments(scene: Scene, geometry, generator: torch.Generator):
     band = None if edge is None else (edge.band_centre(scene.membrane.L2), edge.width)
     filaments = place_filaments(geometry, cfg.count, cfg.depth, generator, band if cfg.placement == "band" else None,
                                 plane=cfg.direction_plane)
-    process = FilamentProcess(filaments, cfg, scene.membrane.x_max, band, band_width=scene.membrane.L2
-                              if band is None else None, steer_rear=cfg.steer_rear)
+    band_width = scene.membrane.L2 if band is None else band[1]
+    process = FilamentProcess(filaments, cfg, scene.membrane.x_max, band, band_width, steer_rear=cfg.steer_rear)
     obstacles = Obstacles(filaments.ends, filaments.tethered, ids=filaments.ids, dtype=geometry.points.dtype,
                           device=geometry.points.device)
     return obstacles, process

@@ -143,6 +143,48 @@ def test_a_rupture_by_the_tether_effect_untethers_its_filament():
     assert torch.equal(obstacles.tethered, f.tethered)
 
 
+def test_a_filament_behind_the_rear_leaves_the_piece_capped_and_the_obstacles_keep_the_others_row_for_row():
+    run = tm.build(tm.Scene.from_dict(quiet_filaments()))
+    process = next(p for p in run.processes if p.name == "filaments")
+    f, problem = process.filaments, run.problem
+    with torch.no_grad():
+        lowest = float(problem.membrane.boundary(problem.points_per_cell).points[:, 1].min())  # d = +y
+    f.ends[3, 1] = lowest - 1.0   # 1 nm behind the rear lines: gone
+    f.ends[5, 1] = lowest - 50.0  # far behind, and tethered: gone too
+    f.ends[7, 1] = lowest + 1.0   # just ahead of them: stays
+    f.status[5] = TETHERED
+    f.status[9] = TETHERED
+    process.sync_obstacles(problem)
+    events = process.step(tm.StepContext(problem, 0.0, 0.1, run.generator))
+    assert {"kind": "leave", "count": 2, "capped": 2} in [e.to_dict() for e in events]
+    assert f.status[3] == CAPPED_STATUS and f.status[5] == CAPPED_STATUS and f.status[7] == UNTETHERED
+    rows = torch.tensor([k for k in range(len(f)) if k not in (3, 5)])
+    assert torch.equal(process.rows(), rows)
+    assert torch.equal(problem.obstacles.points, f.ends[rows]) and torch.equal(problem.obstacles.ids, f.ids[rows])
+    # a rupture of the obstacle of filament 9 (obstacle row 7, after the two that left) untethers filament 9
+    problem.obstacles.untether(problem.obstacles.ids == f.ids[9])
+    ruptures = next(p for p in run.processes if p.name == "filament_ruptures")
+    ruptures.step(tm.StepContext(problem, 0.0, 0.1, run.generator))
+    assert f.status[9] == UNTETHERED and torch.equal(problem.obstacles.tethered, f.tethered[rows])
+    # leaving is for good, and the mask is checkpointed with the buffers
+    f.ends[3, 1] = lowest + 10.0
+    process.step(tm.StepContext(problem, 0.1, 0.1, run.generator))
+    assert not bool(process.inside[3]) and len(problem.obstacles) == len(f) - 2
+    again = tm.build(tm.Scene.from_dict(quiet_filaments()))
+    copy_process = next(p for p in again.processes if p.name == "filaments")
+    copy_process.load_state(process.state())
+    assert torch.equal(copy_process.inside, process.inside)
+
+
+def test_without_leave_at_rear_a_filament_behind_the_rear_stays_an_obstacle():
+    run = tm.build(tm.Scene.from_dict(quiet_filaments(leave_at_rear=False)))
+    process = next(p for p in run.processes if p.name == "filaments")
+    f = process.filaments
+    f.ends[3, 1] -= 1000.0
+    events = process.step(tm.StepContext(run.problem, 0.0, 0.1, run.generator))
+    assert not any(e.kind == "leave" for e in events) and len(run.problem.obstacles) == len(f)
+
+
 def _states(data: dict, steps: int, restart_at: int | None = None):
     run = tm.build(tm.Scene.from_dict(data))
     sim = tm.Simulation(run)

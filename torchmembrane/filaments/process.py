@@ -9,15 +9,33 @@ The ruptures of a solve (the tether effect untethers an obstacle whose force exc
 after every solve) are taken over by :class:`FilamentRuptures`, an "after" process that marks
 those filaments untethered, so that the filament buffers of every recorded step agree with
 the obstacles.
+
+A filament whose barbed end falls behind the rear boundary (r . d below the lowest point of
+the rear lines, d the rear term's direction) has left the simulated frontal piece: it is
+capped, if it was not, and drops out of the obstacles for good (``inside``).  Its closest
+point on the membrane would be on the rear edge, where the normal-plane distance is no
+distance (docs/model.md); what happens behind the piece is not modelled.
 """
 from __future__ import annotations
+
+import math
 
 import torch
 
 from ..process import Event, Process, StepContext
 from .config import ActinConfig
-from .state import UNTETHERED, Filaments, mean_azimuth
+from .growth import ContactLaw
+from .state import CAPPED, UNTETHERED, Filaments, mean_azimuth
 from .step import filament_step
+
+
+def contact_law(effects) -> ContactLaw:
+    """The push and tether laws of an end (filaments.growth.ContactLaw) with the weights of a scene's [effects]."""
+    active = effects.active
+    mu_push = effects.push.mu_push if "push" in active else 0.0
+    tether = effects.tether if "tether" in active else None
+    return ContactLaw(mu_push, None if tether is None else tether.mu_tether,
+                      math.inf if tether is None else tether.f_max)
 
 
 class FilamentProcess(Process):
@@ -30,6 +48,9 @@ class FilamentProcess(Process):
         band: (centre, width) of the leading-edge band in s2 (nm), or None: the whole membrane.
         band_width: L (nm) in the branching rate (the band's width, or L2 without a band).
         steer_rear: set the rear term's direction from the mean azimuth (paper eq. 9) every step.
+        leave_at_rear: filaments behind the rear boundary leave the piece (the module docstring).
+        force_law: ``(d, tethered) -> F`` for the implicit growth (:func:`contact_law`); None: explicit.
+        growth_term: the coupled growth's term (filaments.growth), which then grows the ends in the solve.
     """
 
     name = "filaments"
@@ -37,7 +58,8 @@ class FilamentProcess(Process):
     order = 40  # after the re-parametrization (10) and the predictors (20, 25)
 
     def __init__(self, filaments: Filaments, config: ActinConfig, x_max: float, band: tuple[float, float] | None,
-                 band_width: float, steer_rear: bool = True):
+                 band_width: float, steer_rear: bool = True, leave_at_rear: bool = True, force_law=None,
+                 growth_term=None):
         super().__init__()
         self.filaments = filaments
         self.config = config
@@ -45,6 +67,11 @@ class FilamentProcess(Process):
         self.band = band
         self.band_width = float(band_width)
         self.steer_rear = steer_rear
+        self.leave_at_rear = leave_at_rear
+        self.force_law = force_law
+        self.growth_term = growth_term
+        #: (F,) bool: the rows that are obstacles (False: the filament has left the piece at its rear)
+        self.register_buffer("inside", torch.ones(len(filaments), dtype=torch.bool, device=filaments.ends.device))
 
     def in_band(self, s2: torch.Tensor) -> torch.Tensor:
         """(F,) whether parameter values s2 (F,) lie in the band."""
@@ -53,10 +80,49 @@ class FilamentProcess(Process):
         centre, width = self.band
         return (s2 - centre).abs() <= width / 2
 
+    def rows(self) -> torch.Tensor:
+        """(M,) int64 the filament rows that are the obstacles, in order."""
+        return torch.nonzero(self.inside).flatten()
+
     def sync_obstacles(self, problem) -> None:
-        """The obstacles become the barbed ends (positions, tethered mask, ids)."""
+        """The obstacles become the barbed ends inside the piece (positions, tethered mask, ids)."""
+        f, rows = self.filaments, self.rows()
+        problem.obstacles.replace(f.ends[rows], f.tethered[rows], ids=f.ids[rows])
+
+    def contact(self, problem) -> tuple[torch.Tensor, ...]:
+        """Per filament (F,): force, normal (F, 3), distance, in-band, from the contacts of the obstacle rows.
+
+        A filament that has left the piece is capped: it reads no force and lies far from the membrane.
+        """
+        f, rows = self.filaments, self.rows()
+        problem.freeze()  # the contact points on the membrane of the last solve
+        with torch.no_grad():
+            distances, normals = problem.contact_distances()
+            forces = problem.net_obstacle_forces()
+        far = torch.finfo(f.ends.dtype).max
+        full_forces = f.ends.new_zeros(len(f)).index_copy_(0, rows, forces)
+        full_normals = f.directions.clone().index_copy_(0, rows, normals)
+        full_distances = f.ends.new_full((len(f),), far).index_copy_(0, rows, distances)
+        in_band = torch.zeros(len(f), dtype=torch.bool, device=f.ends.device)
+        in_band[rows] = self.in_band(problem.contact.params[:, 1])
+        return full_forces, full_normals, full_distances, in_band
+
+    def leave(self, problem) -> Event | None:
+        """Filaments behind the rear boundary leave the piece: capped, no longer obstacles; their Event."""
+        terms = problem.energy.terms
+        if not (self.leave_at_rear and "rear" in terms):
+            return None
         f = self.filaments
-        problem.obstacles.replace(f.ends, f.tethered, ids=f.ids)
+        with torch.no_grad():
+            direction = terms["rear"].direction.to(f.ends)
+            lowest = (problem.membrane.boundary(problem.points_per_cell).points @ direction).min()
+            behind = self.inside & (f.ends @ direction < lowest)  # (F,)
+        if not bool(behind.any()):
+            return None
+        capped = behind & f.uncapped
+        f.status[capped] = CAPPED
+        self.inside &= ~behind
+        return Event("leave", {"count": int(behind.sum()), "capped": int(capped.sum())})
 
     def direction(self) -> torch.Tensor:
         """d = (0, cos w, sin w) (3,), w the mean azimuth of the uncapped filaments."""
@@ -65,26 +131,38 @@ class FilamentProcess(Process):
 
     def step(self, ctx: StepContext) -> list[Event]:
         problem, f = ctx.problem, self.filaments
-        problem.freeze()  # the contact points on the membrane of the last solve
-        with torch.no_grad():
-            distances, normals = problem.contact_distances()
-            forces = problem.net_obstacle_forces()
-        counts = filament_step(f, forces=forces, normals=normals, distances=distances,
-                               in_band=self.in_band(problem.contact.params[:, 1]), dt=ctx.dt, t=ctx.t,
-                               config=self.config, x_max=self.x_max, generator=ctx.generator,
-                               band_width=self.band_width)
+        forces, normals, distances, in_band = self.contact(problem)
+        counts = filament_step(f, forces=forces, normals=normals, distances=distances, in_band=in_band,
+                               dt=ctx.dt, t=ctx.t, config=self.config, x_max=self.x_max,
+                               generator=ctx.generator, band_width=self.band_width, force_law=self.force_law,
+                               polymerize=self.growth_term is None)
         f.wrap(self.x_max)
+        born = len(f) - self.inside.shape[0]  # daughters are born at their mothers' ends, inside
+        self.inside = torch.cat([self.inside, self.inside.new_ones(born)])
+        events = list(counts.events)
+        left = self.leave(problem)
+        if left is not None:
+            events.append(left)
         self.sync_obstacles(problem)
+        if self.growth_term is not None:  # the ends grow in the solve, along n . f of this step's contacts
+            problem.freeze()
+            _, normals = problem.contact_distances()
+            rows = self.rows()
+            self.growth_term.set_step(f.ends[rows], f.directions[rows], f.uncapped[rows],
+                                      (normals * f.directions[rows]).sum(-1), ctx.dt)
         rear = problem.energy.terms["rear"] if "rear" in problem.energy.terms else None
         if self.steer_rear and rear is not None:
             rear.set_direction(self.direction())
-        return list(counts.events)
+        return events
 
     def state(self) -> dict[str, torch.Tensor]:
-        return self.filaments.state()
+        return {**self.filaments.state(), "inside": self.inside.detach().cpu().clone()}
 
     def load_state(self, state: dict[str, torch.Tensor]) -> None:
         self.filaments.load_state(state)
+        inside = state.get("inside")  # a checkpoint from before the rule: every row an obstacle
+        self.inside = (torch.ones(len(self.filaments), dtype=torch.bool) if inside is None
+                       else torch.as_tensor(inside, dtype=torch.bool)).to(self.filaments.ends.device)
 
     def extra_repr(self) -> str:
         return f"{self.filaments.extra_repr()}, band={self.band}"
@@ -100,14 +178,14 @@ class FilamentRuptures(Process):
     phase = "after"
     order = 90  # after the tether's rupture
 
-    def __init__(self, filaments: Filaments):
+    def __init__(self, process: FilamentProcess):
         super().__init__()
-        self.filaments = filaments
+        self.process = process
 
     def step(self, ctx: StepContext) -> list[Event]:
-        f = self.filaments
-        broken = f.tethered & ~ctx.problem.obstacles.tethered.to(f.status.device)
-        f.status[broken] = UNTETHERED
+        f, rows = self.process.filaments, self.process.rows()
+        broken = f.tethered[rows] & ~ctx.problem.obstacles.tethered.to(f.status.device)
+        f.status[rows[broken]] = UNTETHERED
         return []
 
     def state(self) -> dict[str, torch.Tensor]:

@@ -36,3 +36,6 @@ class FilamentsConfig(ActinConfig):
     steer_rear: Flag = Field(True, description="set the rear boundary's direction d = (0, cos w, sin w) from the "
                                                "mean azimuth w of the uncapped filaments (paper eq. 9) before "
                                                "every solve, when [effects.rear] is on")
+    leave_at_rear: Flag = Field(True, description=(
+        "a filament whose barbed end falls behind the rear boundary has left the frontal piece: it is capped and "
+        "no longer an obstacle (docs/model.md); only with [effects.rear]"))

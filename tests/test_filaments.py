@@ -18,6 +18,7 @@ from torchmembrane.config import SceneError
 from torchmembrane.filaments import (CAPPED, TETHERED, UNTETHERED, ActinConfig, Filaments, branch_directions,
                                      event_probability, filament_step, mean_azimuth, orientation_angles,
                                      polymerization_rate, substeps_needed, tethered_density)
+from torchmembrane.filaments.rates import contact_force, implicit_growth
 
 X_MAX, BAND = 1000.0, 300.0
 SDS = 4.0  # the statistical tolerance, in standard deviations
@@ -291,6 +292,78 @@ def test_polymerization_does_not_depend_on_the_substeps():
     counts = step(many, quiet(k_tether=50.0), in_band=False, force=force)  # k_tether sets 50 sub-steps
     assert counts.substeps == 50 and step(one, quiet(), in_band=False, force=force).substeps == 1
     assert torch.allclose(many.ends, one.ends, rtol=1e-13, atol=0)
+
+
+def test_the_contact_force_is_minus_the_derivative_of_the_push_and_tether_energies():
+    from torchmembrane.energies.contact import push_penalty, tether_energy
+
+    d = torch.linspace(-5.0, 5.0, 101, dtype=torch.float64).requires_grad_()
+    tethered = torch.arange(101) % 2 == 0
+    energy = push_penalty(d, 1.5) + torch.where(tethered, tether_energy(d, 2.0, 3.0), torch.zeros_like(d))
+    (grad,) = torch.autograd.grad(energy.sum(), d)
+    force = contact_force(d.detach(), tethered, mu_push=1.5, mu_tether=2.0, f_max=3.0)
+    assert torch.allclose(force, -grad, rtol=1e-14, atol=0)
+    assert torch.equal(contact_force(d.detach(), tethered, mu_push=1.5, mu_tether=None, f_max=math.inf),
+                       3.0 * (-d.detach()).clamp_min(0))
+
+
+def _law(mu_push=1.0, mu_tether=1.0, f_max=2.0):
+    return lambda d, tethered: contact_force(d, tethered, mu_push, mu_tether, f_max)
+
+
+def test_implicit_growth_far_from_the_membrane_is_the_explicit_step():
+    config = quiet()
+    explicit, implicit = make(5), make(5)
+    far = torch.linspace(40.0, 400.0, 5, dtype=torch.float64)  # d >= 40 nm: the end never reaches the membrane
+    step(explicit, config, distance=far, in_band=False)
+    filament_step(implicit, **contact(implicit, distance=far, in_band=False), dt=0.1, t=0.0, config=config,
+                  x_max=X_MAX, generator=torch.Generator().manual_seed(0), band_width=BAND, force_law=_law())
+    assert torch.allclose(implicit.ends, explicit.ends, rtol=1e-13, atol=1e-12)
+    assert float(explicit.ends[:, 1].min()) == pytest.approx(config.k_p_max * config.monomer_length * 0.1 * 0.9707,
+                                                               rel=1e-4)
+
+
+def test_implicit_growth_solves_its_equation_and_stalls_at_the_membrane():
+    import scipy.optimize
+
+    config = quiet()
+    l, h = config.monomer_length, 0.1
+    distance = torch.tensor([0.0, 3.0, 0.0, 0.0, 3.0], dtype=torch.float64)
+    cosine = torch.tensor([1.0, 1.0, 0.5, -0.3, 1.0], dtype=torch.float64)
+    tethered = torch.tensor([False, False, False, False, True])
+    law = _law()
+    g = implicit_growth(lambda d: law(d, tethered), distance, cosine, h, l, config.k_p_max, config.gamma,
+                        config.f_stall, config.kT)
+    for i in range(5):  # each root found another way, by Brent's method on the scalar equation
+        def residual(x, i=i):
+            x = torch.tensor([x], dtype=torch.float64)
+            force = law(distance[i:i + 1] - x * cosine[i], tethered[i:i + 1])
+            return float(x - h * l * polymerization_rate(force, l * cosine[i:i + 1], config.k_p_max, config.gamma,
+                                                         config.f_stall, config.kT))
+        assert float(g[i]) == pytest.approx(scipy.optimize.brentq(residual, 0.0, h * l * config.k_p_max,
+                                                                  xtol=1e-14), abs=1e-11)
+    free = h * l * config.k_p_max  # 32.4 nm: how far the explicit step would push an end into the membrane
+    force = law(distance - g * cosine, tethered)
+    assert 0.5 * config.f_stall < float(force[0]) < 1.5 * config.f_stall and float(g[0]) < 2.0  # stalled
+    assert 3.0 < float(g[1]) < 3.0 + float(g[0])  # 3 nm free, then into the membrane, less deep: its force
+    # must slow a growth of over 3 nm in the step, not of g[0]
+    zero = torch.zeros(1, dtype=torch.float64)  # growing away from the membrane: no force, the explicit growth
+    assert float(g[3]) == pytest.approx(float(h * l * polymerization_rate(zero, l * cosine[3:4], config.k_p_max,
+                                                                          config.gamma, config.f_stall, config.kT)),
+                                        rel=1e-12)
+    assert float(g[0]) < 0.1 * free
+    assert float(g[4]) == pytest.approx(float(g[1]), abs=1e-10)  # a tether does not act past the membrane
+
+
+def test_the_implicit_growth_of_a_step_follows_the_substeps_and_the_stiffness():
+    config = quiet(k_tether=50.0)  # 50 sub-steps
+    out = []
+    for law in (_law(mu_push=1.0), _law(mu_push=10.0)):
+        fil = make(3)
+        filament_step(fil, **contact(fil, distance=0.0, in_band=False), dt=0.1, t=0.0, config=config, x_max=X_MAX,
+                      generator=torch.Generator().manual_seed(0), band_width=BAND, force_law=law)
+        out.append(float(fil.ends[0, 1]))
+    assert out[1] < out[0] < 2.0  # a stiffer membrane lets the end in less
 
 
 # ---------------------------------------------------------------------- random events: counts against rates

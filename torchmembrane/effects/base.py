@@ -113,6 +113,9 @@ class Effect:
     def start_solve(self, problem) -> None:
         """Called at the start of every quasistatic solve (a friction resets its reference here)."""
 
+    def before_freeze(self, problem) -> None:
+        """Called at every freeze of a solve, before M* and the contact points are taken (none by default)."""
+
     def processes(self) -> list:
         """Per-step processes of this effect (see simulation.processes); none by default."""
         return []

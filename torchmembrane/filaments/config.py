@@ -11,7 +11,7 @@ from typing import Annotated
 
 from pydantic import Field, Strict
 
-from ..config import Config, Direction, NonNegative, Positive
+from ..config import Config, Direction, NonNegative, Positive, choice
 
 OpenAngle = Annotated[float, Strict(), Field(gt=0, lt=180)]
 HalfAngle = Annotated[float, Strict(), Field(ge=0, le=90)]
@@ -65,6 +65,12 @@ class ActinConfig(Config):
                                                        "plane, degrees in [0, 90], 90: uniform (estimate)")
     f_max: Positive = Field(2.0, description="tether rupture force F_max, pN (estimate, 2-10 pN; 2 pN is the "
                                              "Arp2/3 activator's tether in Schaus & Borisy 2008)")
+    growth: choice("explicit", "implicit", "coupled") = Field("explicit", description=(
+        "the polymerization step: \"explicit\", the paper's Euler step at the force of the step's start; "
+        '"implicit", backward Euler in the end\'s own force on the frozen membrane (it stalls at the membrane); '
+        '"coupled", the growth solved with the membrane, backward Euler at the force of the grown end '
+        "(filaments.growth) (derived from the paper's rate law, docs/filaments.md; the same without obstacle "
+        "forces)"))
     substep_limit: Positive = Field(0.1, description="largest rate x sub-step for any event, dimensionless "
                                                      "(the sources' rate x dt <= 0.1)")
 

@@ -8,7 +8,9 @@ at the end's contact point, the signed distance d (nm, > 0 inside the cell) and 
 the contact point lies in the IRSp53 band.  The step of length dt is cut into
 n = ceil(max rate x dt / substep_limit) sub-steps of length h; each sub-step, in order:
 
-  (a) polymerization: every uncapped end moves by k_p l h f_i (explicit Euler);
+  (a) polymerization: every uncapped end moves by k_p l h f_i (explicit Euler at the frozen
+      force), or, given a force law F(d), by the g that solves g = h l k_p(F(d - g n . f))
+      (backward Euler in the end's own force, the membrane frozen);
   (b) untethering: a tethered end with -F_i > F_max, or outside the band, becomes untethered;
   (c, d) tethering and capping, drawn together as competing events of an untethered end:
       it tethers at k_tether if in the band with |d| <= capture_distance, and is capped at
@@ -32,8 +34,8 @@ import torch
 from .. import _checks
 from ..process import Event
 from .config import ActinConfig
-from .rates import (branch_directions, branching_rate, event_probability, polymerization_rate, substeps_needed,
-                    tethered_density)
+from .rates import (branch_directions, branching_rate, event_probability, implicit_growth, polymerization_rate,
+                    substeps_needed, tethered_density)
 from .state import CAPPED, TETHERED, UNTETHERED, Filaments
 
 FEW = 8  # events list the ids of the filaments concerned up to this many
@@ -127,12 +129,24 @@ def _inputs(filaments: Filaments, forces, normals, distances, in_band) -> _Conta
     return _Contact(values["forces"], values["normals"], values["distances"], band.to(like.device, copy=True))
 
 
-def _polymerize(fil: Filaments, contact: _Contact, h: float, config: ActinConfig) -> torch.Tensor:
-    """(a) Euler step of the uncapped ends: F_i += k_p l h f_i; returns the lengths (F,) grown, nm."""
+def _polymerize(fil: Filaments, contact: _Contact, h: float, config: ActinConfig, force_law=None) -> torch.Tensor:
+    """(a) Growth of the uncapped ends along f_i; returns the lengths (F,) grown, nm.
+
+    Explicit (no ``force_law``): F_i += k_p(F_i) l h f_i at the step's frozen force.  Implicit
+    (``force_law(d, tethered)``, the membrane's force at distance d): the length solves
+    g = h l k_p(F(d - g n . f)) (rates.implicit_growth), the end's own force after the growth.
+    """
     l = config.monomer_length
-    delta = l * (contact.normal * fil.directions).sum(-1)  # (F,) delta_i = l (n . f_i)
-    k_p = polymerization_rate(contact.force, delta, config.k_p_max, config.gamma, config.f_stall, config.kT)
-    length = torch.where(fil.uncapped, k_p * (l * h), 0.0)  # (F,)
+    cosine = (contact.normal * fil.directions).sum(-1)  # (F,) n . f_i; delta_i = l (n . f_i)
+    if force_law is None:
+        k_p = polymerization_rate(contact.force, l * cosine, config.k_p_max, config.gamma, config.f_stall,
+                                  config.kT)
+        length = k_p * (l * h)
+    else:
+        tethered = fil.tethered
+        length = implicit_growth(lambda d: force_law(d, tethered), contact.distance, cosine, h, l, config.k_p_max,
+                                 config.gamma, config.f_stall, config.kT)
+    length = torch.where(fil.uncapped, length, 0.0)  # (F,)
     grown = length[:, None] * fil.directions  # (F, 3)
     fil.ends += grown
     contact.distance -= (grown * contact.normal).sum(-1)  # d = (r0 - F) . n0 is linear in F
@@ -200,9 +214,11 @@ def _branch(fil: Filaments, contact: _Contact, h: float, t_born: float, config: 
 
 
 def _substep(fil: Filaments, contact: _Contact, h: float, t_end: float, config: ActinConfig, x_max: float,
-             band_width: float, generator: torch.Generator, tally: _Tally) -> None:
+             band_width: float, generator: torch.Generator, tally: _Tally, force_law=None,
+             polymerize: bool = True) -> None:
     """One sub-step of length h ending at t_end, (a) to (f) of the module docstring."""
-    tally.polymerized += _polymerize(fil, contact, h, config).sum()
+    if polymerize:
+        tally.polymerized += _polymerize(fil, contact, h, config, force_law).sum()
     changed = _untether(fil, contact, config, tally)
     _tether_or_cap(fil, contact, changed, h, config, generator, tally)
     _branch(fil, contact, h, t_end, config, x_max, band_width, generator, tally)
@@ -212,7 +228,8 @@ def _substep(fil: Filaments, contact: _Contact, h: float, t_end: float, config: 
 @torch.no_grad()
 def filament_step(filaments: Filaments, *, forces: torch.Tensor, normals: torch.Tensor, distances: torch.Tensor,
                   in_band: torch.Tensor, dt: float, t: float, config: ActinConfig, x_max: float,
-                  generator: torch.Generator, band_width: float) -> StepCounts:
+                  generator: torch.Generator, band_width: float, force_law=None,
+                  polymerize: bool = True) -> StepCounts:
     """Advance the filaments from t to t + dt in place (module docstring: the order, the rules).
 
     Args:
@@ -226,6 +243,9 @@ def filament_step(filaments: Filaments, *, forces: torch.Tensor, normals: torch.
         x_max: period in x, nm.
         generator: the run's torch.Generator, on the filaments' device.
         band_width: L, nm (the branching rate's L and the default density window).
+        force_law: ``(d (F,), tethered (F,)) -> (F,)`` the membrane's force on an end at distance d,
+            pN; given, the growth is implicit in it (:func:`_polymerize`), else explicit.
+        polymerize: False skips (a): the growth is the membrane solve's (filaments.growth).
     Returns:
         the counts of the step and its events.
     """
@@ -238,5 +258,6 @@ def filament_step(filaments: Filaments, *, forces: torch.Tensor, normals: torch.
     h = dt / n
     tally = _Tally(filaments.ends)
     for j in range(n):
-        _substep(filaments, contact, h, t + dt * (j + 1) / n, config, x_max, band_width, generator, tally)
+        _substep(filaments, contact, h, t + dt * (j + 1) / n, config, x_max, band_width, generator, tally,
+                 force_law, polymerize)
     return tally.counts(n)

@@ -15,7 +15,8 @@ import torch
 from ..config import SceneError
 from ..effects import BuildContext, Effect, build_effects
 from ..filaments.placement import place_filaments
-from ..filaments.process import FilamentProcess, FilamentRuptures
+from ..filaments.growth import GrowthEffect, GrowthProcess
+from ..filaments.process import FilamentProcess, FilamentRuptures, contact_law
 from ..membrane import Membrane
 from ..obstacles import Obstacles
 from ..process import Process
@@ -110,19 +111,26 @@ def _obstacles(scene: Scene, dtype, device) -> Obstacles | None:
 
 
 def _filaments(scene: Scene, geometry, generator: torch.Generator):
-    """The initial filaments (filaments.scene), their obstacles and their process; None without [filaments]."""
+    """The initial filaments (filaments.scene), their obstacles, their process and the coupled growth's effect.
+
+    None, None, None without [filaments]; the effect is None unless ``growth = "coupled"``.
+    """
     cfg = scene.filaments
     if cfg is None:
-        return None, None
+        return None, None, None
     edge = scene.effects.leading_edge if "leading_edge" in scene.effects.active else None
     band = None if edge is None else (edge.band_centre(scene.membrane.L2), edge.width)
     filaments = place_filaments(geometry, cfg.count, cfg.depth, generator, band if cfg.placement == "band" else None,
                                 plane=cfg.direction_plane)
     band_width = scene.membrane.L2 if band is None else band[1]
-    process = FilamentProcess(filaments, cfg, scene.membrane.x_max, band, band_width, steer_rear=cfg.steer_rear)
+    law = contact_law(scene.effects)
+    growth = GrowthEffect(cfg, law) if cfg.growth == "coupled" else None
+    process = FilamentProcess(filaments, cfg, scene.membrane.x_max, band, band_width, steer_rear=cfg.steer_rear,
+                              leave_at_rear=cfg.leave_at_rear, force_law=law.force if cfg.growth == "implicit" else None,
+                              growth_term=None if growth is None else growth.term)
     obstacles = Obstacles(filaments.ends, filaments.tethered, ids=filaments.ids, dtype=geometry.points.dtype,
                           device=geometry.points.device)
-    return obstacles, process
+    return obstacles, process, growth
 
 
 def build(scene: Scene, device: torch.device | str | None = None, points_per_cell: int = 4) -> Run:
@@ -138,11 +146,13 @@ def build(scene: Scene, device: torch.device | str | None = None, points_per_cel
         boundary = membrane.boundary(points_per_cell)
     _check_initial_shape(geometry)
     generator = torch.Generator(device=device).manual_seed(scene.seed)
-    obstacles, filament_process = _filaments(scene, geometry, generator)
+    obstacles, filament_process, growth = _filaments(scene, geometry, generator)
     if obstacles is None:
         obstacles = _obstacles(scene, dtype, device)
     context = BuildContext(membrane, geometry, boundary, obstacles, points_per_cell, scene)
     effects = build_effects(scene.effects, context, dtype=dtype, device=device)
+    if growth is not None:
+        effects.append(growth)
     _check_inputs(scene, effects)
     problem = QuasistaticProblem(membrane, effects, obstacles, points_per_cell)
     _warn_about_obstacles(scene, geometry, boundary, problem)
@@ -157,7 +167,9 @@ def build(scene: Scene, device: torch.device | str | None = None, points_per_cel
         motion = PrescribedMotion(scene.obstacles)
         processes.append(ObstacleMotion())
     if filament_process is not None:
-        processes += [filament_process, FilamentRuptures(filament_process.filaments)]
+        processes += [filament_process, FilamentRuptures(filament_process)]
+        if growth is not None:
+            processes.append(GrowthProcess(filament_process, growth.term))
     for effect in effects:
         processes += effect.processes()
     names = [p.name for p in processes]

@@ -150,9 +150,12 @@ class QuasistaticProblem(nn.Module):
         """Freeze M* and the contact points at the current shape.
 
         Returns the largest move (nm, in parameter space) of a contact point since the
-        last freeze (0 without obstacles, inf at the first freeze).
+        last freeze (0 without obstacles, inf at the first freeze).  Every effect may first
+        update what it keeps per freeze (Effect.before_freeze: the coupled growth moves the obstacles).
         """
         with torch.no_grad():
+            for effect in self.effects:
+                effect.before_freeze(self)
             if "frozen_geometry" in self.requires:
                 self.frozen_geometry = self.membrane(second_order=False)
             if "frozen_boundary" in self.requires:

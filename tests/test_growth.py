@@ -1,0 +1,146 @@
+"""The coupled growth (filaments.growth): the dissipation potential of the force-velocity law, the
+per-end elimination of the growth, its term's value, gradient and Hessian, and a coupled step."""
+from __future__ import annotations
+
+import copy
+import math
+
+import pytest
+import torch
+
+import torchmembrane as tm
+from torchmembrane.filaments import ActinConfig, polymerization_rate
+from torchmembrane.filaments.growth import (ContactLaw, GrowthTerm, dissipation, dissipation_curvature,
+                                            dissipation_slope, optimal_growth)
+from torchmembrane.energies import EnergyInputs
+
+CONFIG = ActinConfig()
+DT = 0.1
+LAW = ContactLaw(mu_push=1.0, mu_tether=1.0, f_max=2.0)
+F64 = torch.float64
+
+
+def test_the_dissipation_s_derivatives_are_its_slope_and_curvature():
+    g = torch.linspace(0.5, 31.0, 40, dtype=F64).requires_grad_()
+    c = torch.linspace(-0.8, 1.0, 40, dtype=F64)
+    (slope,) = torch.autograd.grad(dissipation(g, c, DT, CONFIG).sum(), g, create_graph=True)
+    assert torch.allclose(slope, dissipation_slope(g, c, DT, CONFIG), rtol=1e-11, atol=1e-12)
+    (curv,) = torch.autograd.grad(slope.sum(), g)
+    assert torch.allclose(curv, dissipation_curvature(g.detach(), DT, CONFIG), rtol=1e-10)
+    assert bool((curv > 0).all())  # convex
+
+
+def test_the_optimal_growth_is_backward_euler_at_the_force_of_the_grown_end():
+    d = torch.tensor([0.0, 3.0, -1.0, 2.5, 50.0, 0.5], dtype=F64)
+    c = torch.tensor([1.0, 0.7, 1.0, 1.0, 1.0, -0.4], dtype=F64)
+    tethered = torch.tensor([False, False, False, True, False, False])
+    g, _ = optimal_growth(LAW, d, tethered, c, DT, CONFIG)
+    l = CONFIG.monomer_length
+    force = LAW.force(d - c * g, tethered)
+    rate = polymerization_rate(force, l * c, CONFIG.k_p_max, CONFIG.gamma, CONFIG.f_stall, CONFIG.kT)
+    assert torch.allclose(g / DT, l * rate, rtol=1e-9)
+    free = DT * l * CONFIG.k_p_max
+    assert float(g[0]) < 0.1 * free and 0.5 * CONFIG.f_stall < float(force[0]) < 1.5 * CONFIG.f_stall  # stalled
+    assert float(g[4]) == pytest.approx(free * 0.9707, rel=1e-4)  # far: the free growth, F = 0
+
+
+def _set(term, cosine, coupled):
+    m = cosine.shape[0]
+    term.set_step(torch.zeros(m, 3, dtype=F64), torch.tensor([0.0, 1.0, 0.0], dtype=F64).expand(m, 3), coupled,
+                  cosine, DT)
+
+
+def test_the_term_is_the_minimum_over_the_growth_found_by_a_grid_search():
+    d = torch.tensor([0.3, -0.5, 1.5, 4.0], dtype=F64)
+    c = torch.tensor([0.9, 1.0, 0.6, 1.0], dtype=F64)
+    tethered = torch.tensor([False, False, True, False])
+    term = GrowthTerm(LAW, CONFIG)
+    _set(term, c, torch.ones(4, dtype=torch.bool))
+    value = term(EnergyInputs(geometry=None, distances=d, tethered=tethered))
+    grid = torch.linspace(1e-9, DT * CONFIG.monomer_length * CONFIG.k_p_max - 1e-9, 400001, dtype=F64)[:, None]
+    brute = (LAW.energy(d - c * grid, tethered.expand(grid.shape[0], 4)) + dissipation(grid, c, DT, CONFIG)
+             - LAW.energy(d, tethered)).min(0).values.sum()
+    assert float(value) == pytest.approx(float(brute), abs=1e-6)
+
+
+def test_the_term_s_gradient_and_hessian_match_finite_differences_of_re_solved_growths():
+    c = torch.tensor([0.9, 1.0, 0.6, 1.0, 0.8], dtype=F64)
+    tethered = torch.tensor([False, False, True, True, False])
+    term = GrowthTerm(LAW, CONFIG)
+    _set(term, c, torch.tensor([True, True, True, True, False]))
+
+    def energy(d):
+        return term(EnergyInputs(geometry=None, distances=d, tethered=tethered))
+
+    d = torch.tensor([0.4, -0.7, 1.2, 3.0, -0.5], dtype=F64, requires_grad=True)  # away from the kinks
+    assert torch.autograd.gradcheck(energy, (d,), eps=1e-6, atol=1e-7)
+    assert torch.autograd.gradgradcheck(energy, (d,), eps=1e-6, atol=1e-6)
+    (grad,) = torch.autograd.grad(energy(d), d)
+    g, _ = optimal_growth(LAW, d.detach(), tethered, c, DT, CONFIG)
+    # a growth b already taken: the term eliminates the rest, and its minimum over the total is the same,
+    # E_b(d - c b) + e(d - c b) + Psi(b) = E_0(d) + e(d) summed over the coupled ends
+    mask = term.coupled
+    plain = float(energy(d).detach()) + float(LAW.energy(d.detach(), tethered)[mask].sum())
+    term.base = torch.where(mask, 0.5 * g, 0.0)
+    d_half = (d.detach() - c * term.base).requires_grad_()
+    taken = float(energy(d_half).detach()) + float((LAW.energy(d_half.detach(), tethered)
+                                           + dissipation(term.base, c, DT, CONFIG))[mask].sum())
+    assert taken == pytest.approx(plain, abs=1e-9)
+    assert torch.autograd.gradgradcheck(energy, (d_half,), eps=1e-6, atol=1e-6)
+    term.base = torch.zeros_like(term.base)
+    coupled = torch.tensor([True, True, True, True, False])
+    expected = torch.where(coupled, LAW.slope(d.detach() - c * g, tethered) - LAW.slope(d.detach(), tethered), 0.0)
+    assert torch.allclose(grad, expected, rtol=1e-10, atol=1e-12)  # envelope: e'(d - c g*) - e'(d)
+
+
+def test_the_term_is_zero_once_the_growth_is_applied_and_refuses_a_stale_size():
+    term = GrowthTerm(LAW, CONFIG)
+    _set(term, torch.ones(3, dtype=F64), torch.ones(3, dtype=torch.bool))
+    term.pending = False
+    d = torch.zeros(3, dtype=F64)
+    assert float(term(EnergyInputs(geometry=None, distances=d, tethered=torch.zeros(3, dtype=torch.bool)))) == 0.0
+    term.pending = True
+    with pytest.raises(ValueError, match="set for 3 ends but got 2"):
+        term(EnergyInputs(geometry=None, distances=d[:2], tethered=torch.zeros(2, dtype=torch.bool)))
+
+
+def _coupled_scene(**changes) -> dict:
+    from test_lamellipodium import small
+
+    data = small(count=60, t_end=0.3)
+    data["filaments"]["growth"] = "coupled"
+    data["filaments"].update(changes)
+    return data
+
+
+def test_a_coupled_step_grows_the_ends_by_their_growth_and_leaves_the_membrane_in_equilibrium():
+    run = tm.build(tm.Scene.from_dict(_coupled_scene(k_br_max=0.0, p_cap=0.0, k_tether=0.0)))
+    sim = tm.Simulation(run)
+    sim.step()
+    process = next(p for p in run.processes if p.name == "filaments")
+    term = run.problem.energy.terms["growth"]
+    before = process.filaments.ends.clone()
+    record = sim.step()
+    assert record.converged and not term.pending
+    move = process.filaments.ends - before
+    move[:, 0] = torch.remainder(move[:, 0] + 250.0, 500.0) - 250.0  # periodic in x (x_max = 500 nm)
+    grown = torch.linalg.vector_norm(move, dim=-1)
+    assert float(grown.max()) > 1.0 and float(grown.max()) < DT * CONFIG.monomer_length * CONFIG.k_p_max
+    # the plain terms at the grown ends hold the membrane where the coupled solve left it
+    sim.coordinates.rebase()
+    run.problem.freeze()
+    sim.coordinates.closure(run.problem.closure)
+    tol = run.settings.grad_tol * tm.simulation.solver.force_scale(run.problem)
+    assert float(sim.coordinates.parameter.grad.abs().max()) < 5 * tol
+    # and no end sits deeper in the membrane than a stalled one
+    d, _ = run.problem.contact_distances()
+    assert float(d.min()) > -2.0
+
+
+def test_a_coupled_run_resumes_bitwise():
+    from test_lamellipodium import _states
+    from test_resume import assert_same
+
+    data = _coupled_scene(count=16)
+    a, b = _states(data, 4), _states(data, 4, restart_at=2)
+    assert_same(a.to_dict(), b.to_dict())

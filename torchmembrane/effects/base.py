@@ -10,7 +10,11 @@ the time loop and the writers never name a concrete term:
 * :meth:`Effect.hessian`: its share of the preconditioner (sparse PSD matrices and
   low-rank vectors in the control points), unless ``local`` says its terms are sums of
   per-point densities of D, whose blocks the problem takes by automatic differentiation;
-* :meth:`Effect.start_solve`: what it resets at the start of every solve;
+* :meth:`Effect.start_solve`: what it resets at the start of every solve, and
+  :meth:`Effect.solve_references`: the same as differentiable functions of that shape
+  (the implicit gradient of a trajectory carries them back, torchmembrane.implicit);
+* :meth:`Effect.branch_distances`: how far each contact is from a change of its terms'
+  branch (a tether's cap), where the implicit gradient refuses;
 * :meth:`Effect.force_scale`: the largest force it exerts (pN), which sets the solver's
   tolerance;
 * diagnostics: the fields it adds to each step record (:meth:`Effect.record`), its
@@ -112,6 +116,22 @@ class Effect:
 
     def start_solve(self, problem) -> None:
         """Called at the start of every quasistatic solve (a friction resets its reference here)."""
+
+    def solve_references(self, geometry) -> dict[str, torch.Tensor]:
+        """The buffers of its terms that :meth:`start_solve` sets, as functions of the shape at the start.
+
+        Keys ``"<term>.<buffer>"``; ``geometry`` is the (differentiable) Geometry of that shape at the
+        quadrature points, ``second_order=False``.  None by default.
+        """
+        return {}
+
+    def branch_distances(self, problem, distances: torch.Tensor) -> torch.Tensor | None:
+        """(M,) nm from each contact's distance d to the nearest d where its terms change branch.
+
+        A term that is smooth in d everywhere returns None (the default).  The implicit gradient
+        refuses an equilibrium closer than its ``branch_tol`` to a branch change (torchmembrane.implicit).
+        """
+        return None
 
     def processes(self) -> list:
         """Per-step processes of this effect (see simulation.processes); none by default."""

@@ -131,5 +131,9 @@ class PushEffect(Effect):
         weight = torch.where(d < 0, 2 * self.config.mu_push, 0.0)
         return contact_gram(problem, weight, normals)
 
+    def branch_distances(self, problem, distances):
+        """|d|: the penalty's second derivative jumps from 2 mu_push to 0 at d = 0."""
+        return distances.abs()
+
     def obstacle_forces(self, problem, distances):
         return 2 * self.config.mu_push * torch.clamp(-distances, min=0.0)

@@ -31,3 +31,8 @@ class TangentialEffect(Effect):
     def start_solve(self, problem) -> None:
         with torch.no_grad():
             self.term.set_reference(problem.membrane(second_order=False))
+
+    def solve_references(self, geometry) -> dict[str, torch.Tensor]:
+        """r_ref, n_ref and the weights d sigma_ref of the shape at the start of the solve."""
+        return {"friction.ref_points": geometry.points, "friction.ref_normals": geometry.normals,
+                "friction.ref_weights": geometry.weights}

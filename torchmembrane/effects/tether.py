@@ -152,6 +152,13 @@ class TetherEffect(Effect):
     def force_scale(self, grid) -> float:
         return self.config.f_max
 
+    def branch_distances(self, problem, distances):
+        """|d| and |d - d_c| for the tethered obstacles (the spring starts and is capped there), inf for the rest."""
+        obstacles = problem.obstacles
+        d_c = self.term.breaking_distances(distances, obstacles.f_max)
+        gap = torch.minimum(distances.abs(), (distances - d_c).abs())
+        return torch.where(obstacles.tethered, gap, torch.full_like(gap, float("inf")))
+
     def obstacle_forces(self, problem, distances):
         return -self.term.force(distances, problem.obstacles.tethered)
 

@@ -34,6 +34,9 @@ class EnergyInputs:
         frozen_boundary: LineSamples of the rear boundary of M* (no gradient), for ``"frozen_boundary"``.
         obstacles: the Obstacles (per-obstacle data such as ``f_max``), with ``distances``.
         extra: further named inputs of terms added later (for example a leading-edge line).
+        frozen_grad: keep the gradient of ``frozen_geometry`` and ``frozen_boundary`` (default
+            False: the frozen terms detach them); the implicit differentiation of the fixed point
+            (torchmembrane.implicit) sets it to differentiate the frozen forces in M*.
     """
 
     geometry: Geometry
@@ -44,6 +47,7 @@ class EnergyInputs:
     frozen_boundary: Any = None
     obstacles: Any = None
     extra: dict = dataclasses.field(default_factory=dict)
+    frozen_grad: bool = False
 
 
 def geometry_of(inputs: Geometry | EnergyInputs) -> Geometry:

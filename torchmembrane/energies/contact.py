@@ -113,12 +113,12 @@ class Tether(nn.Module):
             if limits.shape != distances.shape:
                 raise ValueError(f"Tether got limits for {limits.numel()} obstacles but {distances.numel()} distances")
             limits = limits.to(distances)
-            return torch.where(torch.isnan(limits), torch.full_like(distances, self.f_max), limits)
+            return torch.where(torch.isnan(limits), self.f_max + torch.zeros_like(distances), limits)
         if self.limits.numel():
             if self.limits.shape != distances.shape:
                 raise ValueError(f"Tether has limits for {self.limits.numel()} obstacles but got {distances.numel()}")
             return self.limits.to(distances)
-        return torch.full_like(distances, self.f_max)
+        return self.f_max + torch.zeros_like(distances)  # f_max may be a tensor (torchmembrane.implicit)
 
     def breaking_distances(self, distances: torch.Tensor, limits: torch.Tensor | None = None) -> torch.Tensor:
         """d_c (M,) in nm of each obstacle (``limits`` as in :meth:`f_max_of`)."""

@@ -20,7 +20,9 @@ The fixed point.  The shape is a fixed point of the map
 so a solver minimises with M* frozen (``EnergyInputs.frozen_geometry`` /
 ``frozen_boundary`` from ``membrane()`` / ``membrane.boundary()`` under no_grad),
 sets M* to the minimiser and repeats until M* stops changing.  The frozen
-quantities are detached here as well, so passing a differentiable shape is harmless.
+quantities are detached here as well, so passing a differentiable shape is harmless, unless
+``EnergyInputs.frozen_grad`` asks to keep their gradient (the implicit differentiation of
+the fixed point, torchmembrane.implicit).
 """
 from __future__ import annotations
 
@@ -31,11 +33,18 @@ from .. import _checks
 from .base import EnergyInputs, integrate, required
 
 
-def frozen_work(points: torch.Tensor, directions: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
-    """int r . v* dmu* ~ sum_i (r_i . v_i) w_i with v* and w* detached (nm^3 or nm^2)."""
+def frozen_work(points: torch.Tensor, directions: torch.Tensor, weights: torch.Tensor,
+                detach: bool = True) -> torch.Tensor:
+    """int r . v* dmu* ~ sum_i (r_i . v_i) w_i with v* and w* detached (nm^3 or nm^2).
+
+    ``detach=False`` keeps the frozen shape's gradient: the implicit differentiation of the
+    fixed point (torchmembrane.implicit) needs d/dM* of the frozen force.
+    """
     if points.shape != directions.shape:
         raise ValueError(f"points have shape {tuple(points.shape)} but the frozen directions {tuple(directions.shape)}")
-    return integrate((points * directions.detach()).sum(-1), weights.detach())
+    if detach:
+        directions, weights = directions.detach(), weights.detach()
+    return integrate((points * directions).sum(-1), weights)
 
 
 def _same_samples(current, frozen, what: str, term: str) -> None:
@@ -72,7 +81,7 @@ class Pull(nn.Module):
         current = required(inputs, "boundary", "Pull")
         frozen = required(inputs, "frozen_boundary", "Pull")
         _same_samples(current, frozen, "boundaries", "Pull")
-        return self.mu_pull * frozen_work(current.points, frozen.conormal, frozen.weights)
+        return self.mu_pull * frozen_work(current.points, frozen.conormal, frozen.weights, not inputs.frozen_grad)
 
     def extra_repr(self) -> str:
         return f"mu_pull={self.mu_pull}"
@@ -98,7 +107,7 @@ class Volume(nn.Module):
         current = required(inputs, "geometry", "Volume")
         frozen = required(inputs, "frozen_geometry", "Volume")
         _same_samples(current, frozen, "geometries", "Volume")
-        return self.mu_vol * frozen_work(current.points, frozen.normals, frozen.weights)
+        return self.mu_vol * frozen_work(current.points, frozen.normals, frozen.weights, not inputs.frozen_grad)
 
     def extra_repr(self) -> str:
         return f"mu_vol={self.mu_vol}"

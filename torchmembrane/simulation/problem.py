@@ -186,25 +186,33 @@ class QuasistaticProblem(nn.Module):
         geo = self.contact_geometry()
         return _distance.normal_plane_distance(geo.points, geo.normals, self.contact.images)
 
-    def inputs(self, geometry: Geometry) -> EnergyInputs:
-        """EnergyInputs with exactly the fields the terms require."""
+    def inputs(self, geometry: Geometry, distances: torch.Tensor | None = None,
+               frozen: tuple | None = None) -> EnergyInputs:
+        """EnergyInputs with exactly the fields the terms require.
+
+        ``distances`` (M,) and ``frozen`` (frozen geometry, frozen boundary) replace the frozen state's
+        (the implicit gradient passes them as differentiable functions of the shape, torchmembrane.implicit);
+        with ``frozen`` given, the inputs keep its gradient (``EnergyInputs.frozen_grad``).
+        """
         req = self.requires
         fields = {}
         if "boundary" in req:
             fields["boundary"] = self.membrane.boundary(self.points_per_cell)
             self.counts["boundary"] += 1
         if "distances" in req:
-            fields["distances"] = self.distances(geometry)
+            fields["distances"] = self.distances(geometry) if distances is None else distances
             fields["tethered"] = self.obstacles.tethered
             fields["obstacles"] = self.obstacles
+        if frozen is not None:
+            fields["frozen_grad"] = True
         if "frozen_geometry" in req:
-            if self.frozen_geometry is None:
+            if frozen is None and self.frozen_geometry is None:
                 self.freeze()
-            fields["frozen_geometry"] = self.frozen_geometry
+            fields["frozen_geometry"] = self.frozen_geometry if frozen is None else frozen[0]
         if "frozen_boundary" in req:
-            if self.frozen_boundary is None:
+            if frozen is None and self.frozen_boundary is None:
                 self.freeze()
-            fields["frozen_boundary"] = self.frozen_boundary
+            fields["frozen_boundary"] = self.frozen_boundary if frozen is None else frozen[1]
         lines = sorted(key for key in req if key.startswith("line@"))  # "line@c": the samples of s2 = c
         if lines:
             fields["extra"] = {key: self.membrane.line(float(key[5:]), self.points_per_cell) for key in lines}

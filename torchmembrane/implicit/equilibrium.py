@@ -34,6 +34,7 @@ import torch
 
 from ..simulation.loop import _reset
 from ..simulation.solver import make_coordinates, make_optimizer, solve
+from .chart import held_coordinates
 from .adjoint import check_definite, solve_adjoint
 from .errors import EquilibriumError
 from .parameters import Binding
@@ -77,10 +78,12 @@ class Equilibrium:
         definite_tol: refuse a Hessian whose smallest eigenvalue is below this fraction of its largest.
         rtol: the adjoint system's relative residual.
         check: check the Hessian's definiteness (one dense eigensolve) in every backward pass.
+        hold_chart: solve in the chart of the start shape, not re-based (chart.HeldNormalCoordinates):
+            for finite differences warm-started at X*, which then measure the implicit gradient's derivative.
     """
 
     def __init__(self, problem, settings, names, optimizer=None, *, branch_tol: float = 1e-6,
-                 definite_tol: float = 1e-10, rtol: float = 1e-10, check: bool = True):
+                 definite_tol: float = 1e-10, rtol: float = 1e-10, check: bool = True, hold_chart: bool = False):
         if settings.translate is not None:
             raise NotImplementedError("the implicit gradient does not take rigid modes ([solver] translate) yet")
         self.problem, self.settings = problem, settings
@@ -89,6 +92,7 @@ class Equilibrium:
         self.coordinates = make_coordinates(problem, settings)
         self.optimizer = optimizer if optimizer is not None else make_optimizer(self.coordinates, settings)
         self.branch_tol, self.definite_tol, self.rtol, self.check = branch_tol, definite_tol, rtol, check
+        self.hold_chart = hold_chart
         self.stats = Statistics()
 
     def __call__(self, theta, start: torch.Tensor | None = None) -> torch.Tensor:
@@ -107,6 +111,9 @@ class Equilibrium:
         with torch.no_grad():
             problem.membrane.control_points.copy_(start)
         self.binding.assign(values)
+        if self.hold_chart:
+            self.coordinates = held_coordinates(problem, self.settings)
+            self.optimizer = make_optimizer(self.coordinates, self.settings)
         _reset(self.optimizer)
         with torch.enable_grad():  # autograd.Function.forward runs without grad; the solver needs it
             summary = solve(problem, self.optimizer, self.settings, self.coordinates)

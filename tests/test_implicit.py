@@ -1,0 +1,246 @@
+"""The implicit gradient of an equilibrium (torchmembrane.implicit) against central finite differences of
+full solves, for every parameter kind, on the minimal scene and a small tube; its refusals (an indefinite
+Hessian, a contact at a tether's cap) and the gradient of a trajectory."""
+from __future__ import annotations
+
+import sys
+import tomllib
+from pathlib import Path
+
+import pytest
+import torch
+
+import torchmembrane as tm
+from torchmembrane.implicit import Equilibrium, EquilibriumError, directional_difference, trajectory
+from torchmembrane.implicit.finite_difference import relative_error
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "experiments"))
+from tube_probe import tube_scene  # noqa: E402
+
+TOL = 1e-5  # the issue's bound on the relative error against finite differences
+STEP = 1e-3  # central differences: the relative step of a parameter (nm for a position)
+
+
+def f64(value) -> torch.Tensor:
+    return torch.tensor(value, dtype=torch.float64)
+
+
+def minimal_data(n: int = 9) -> dict:
+    """The minimal scene on a small grid, the obstacle already pushing, a rear pull and a softer push."""
+    data = tomllib.loads((ROOT / "experiments" / "scenes" / "minimal.toml").read_text())
+    data["membrane"].update(n1=n, n2=n, q=2)
+    data["obstacles"][0]["position"] = [200.0, 200.0, 3.0]
+    data["effects"]["push"]["mu_push"] = 10.0
+    data["effects"]["pull"] = {"mu_pull": 0.05}
+    data.pop("output", None)
+    return data
+
+
+def tight(run, **extra):
+    """Newton solves to the round-off floor: the finite differences need them."""
+    update = dict(method="newton", newton_shift=1e-12, grad_tol=1e-9, fixed_point_tol=1e-10, max_outer=200)
+    update.update(extra)
+    return run.settings.model_copy(update=update)
+
+
+def loading(shape, seed: int, z_only: bool = False) -> torch.Tensor:
+    c = torch.randn(shape, generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
+    if z_only:
+        c[..., :2] = 0.0
+    return c
+
+
+def direction_of(value: torch.Tensor) -> torch.Tensor:
+    if value.dim() == 0:
+        return torch.ones_like(value)
+    d = torch.zeros_like(value)
+    d[0] = torch.tensor([0.3, -0.5, 1.0], dtype=value.dtype)
+    return d
+
+
+def check_against_differences(eq, fd_eq, values, grads, loss_weights, start):
+    """Every parameter's directional derivative: implicit against central differences; the errors."""
+    def loss(v):
+        with torch.no_grad():
+            return float((loss_weights * fd_eq(v, start)).sum())
+
+    errors = {}
+    for i, name in enumerate(eq.names):
+        d = [torch.zeros_like(v) for v in values]
+        d[i] = direction_of(values[i])
+        h = STEP * (float(values[i].abs()) if values[i].dim() == 0 else 1.0)
+        fd = directional_difference(loss, values, d, h)
+        implicit = 0.0 if grads[i] is None else float((grads[i] * d[i]).sum())
+        errors[name] = (implicit, fd)
+    return errors
+
+
+@pytest.fixture(scope="module")
+def minimal():
+    run = tm.build(tm.Scene.from_dict(minimal_data()))
+    names = ["bending.mu_bend", "volume.mu_vol", "pull.mu_pull", "push.mu_push", "area.mu_area", "obstacles.points"]
+    eq = Equilibrium(run.problem, tight(run), names)
+    values = [f64(82.0), f64(1e-5), f64(0.05), f64(10.0), f64(1e-3), run.obstacles.points.clone()]
+    x0 = run.membrane.control_points.detach().clone()
+    c = loading(x0.shape, 0)
+    theta = [v.clone().requires_grad_(True) for v in values]
+    x = eq(theta, x0)
+    grads = torch.autograd.grad((c * x).sum(), theta, allow_unused=True)
+    return run, eq, values, grads, c, x0
+
+
+def test_the_minimal_scene_gradient_matches_finite_differences_of_full_solves(minimal):
+    run, eq, values, grads, c, x0 = minimal
+    assert float(run.problem.obstacle_forces()["push"][0]) > 0.5  # the obstacle pushes: the contact terms act
+    errors = check_against_differences(eq, eq, values, grads, c, x0)  # every solve from the same start
+    for name, (implicit, fd) in errors.items():
+        assert abs(fd) > 1e-8, name
+        assert relative_error(implicit, fd) <= TOL, (name, implicit, fd)
+
+
+def test_the_adjoint_takes_a_few_products_and_differs_from_the_frozen_hessian(minimal):
+    """GMRES preconditioned by the frozen Hessian: a handful of J^T v, and the fixed point's J is not H_frozen."""
+    run, eq, values, grads, c, x0 = minimal
+    assert 1 <= eq.stats.adjoint_products <= 20
+    assert eq.stats.smallest_eigenvalue > 0
+
+
+@pytest.fixture(scope="module")
+def tube():
+    """The tube scene at n = 9 (normal coordinates, 24 tethered anchors), the obstacle pushed to z = 20 nm."""
+    run = tm.build(tube_scene(9, 10.0, 20.0))
+    points = run.obstacles.points.clone()
+    points[0, 2] = 20.0
+    run.obstacles.move_to(points)
+    settings = tight(run, grad_tol=5e-9)
+    names = ["bending.mu_bend", "tension.sigma", "tether.mu_tether", "tether.f_max", "push.mu_push",
+             "obstacles.points"]
+    eq = Equilibrium(run.problem, settings, names)
+    values = [f64(82.0), f64(0.02), f64(0.5), f64(50.0), f64(1e3), run.obstacles.points.clone()]
+    x0 = run.membrane.control_points.detach().clone()
+    c = loading(x0.shape, 1, z_only=True)
+    theta = [v.clone().requires_grad_(True) for v in values]
+    x = eq(theta, x0)
+    grads = torch.autograd.grad((c * x).sum(), theta, allow_unused=True)
+    return run, eq, settings, values, grads, c, x.detach().clone()
+
+
+def test_the_tube_gradient_matches_finite_differences_in_the_held_chart(tube):
+    run, eq, settings, values, grads, c, x_star = tube
+    held = Equilibrium(run.problem, settings, eq.names, hold_chart=True)  # full solves from X*, chart held there
+    errors = check_against_differences(eq, held, values, grads, c, x_star)
+    for name, (implicit, fd) in errors.items():
+        if name == "tether.f_max":  # every anchor engaged below its cap: the equilibrium does not read F_max
+            assert implicit == 0.0 and abs(fd) < 1e-9
+            continue
+        assert abs(fd) > 1e-8, name
+        assert relative_error(implicit, fd) <= TOL, (name, implicit, fd)
+
+
+def test_an_indefinite_hessian_is_refused_naming_its_smallest_eigenvalue():
+    """Free xyz control points on a sheet under tension with a weak gauge: in-plane modes of negative stiffness."""
+    run = tm.build(tube_scene(9, 10.0, 20.0, frame=True))
+    points = run.obstacles.points.clone()
+    points[0, 2] = 20.0
+    run.obstacles.move_to(points)
+    settings = run.settings.model_copy(update=dict(grad_tol=1e-8, max_outer=200, max_iter=500))
+    eq = Equilibrium(run.problem, settings, ["tension.sigma"])
+    sigma = f64(0.02).requires_grad_(True)
+    x = eq([sigma])
+    with pytest.raises(EquilibriumError, match="smallest eigenvalue -") as info:
+        torch.autograd.grad(x.sum(), [sigma])
+    assert info.value.reason == "indefinite"
+
+
+def tethered_data() -> dict:
+    data = minimal_data()
+    # no friction, whose reference is the start of each solve: every solve lands on the same equilibrium;
+    # a stiffer mesh regularity alone holds the parametrization
+    data["effects"].pop("tangential")
+    data["effects"]["mesh"]["mu_mesh"] = 0.05
+    data["effects"]["tether"] = {"mu_tether": 0.5, "f_max": 50.0, "predictor": False}
+    # on the sheet: as the pushed sheet lifts off it, the spring stretches and pulls it down
+    data["obstacles"].append({"position": [175.0, 200.0, 0.0], "tethered": True})
+    return data
+
+
+def test_near_a_tether_rupture_the_gradient_is_right_on_one_side_or_refused():
+    """The cap d_c = F_max / k moved to just beyond, onto and below the engaged equilibrium's stretch d*.
+
+    Every solve starts at the engaged equilibrium (the scene has no start-dependent reference, so it
+    lands there while the tether holds): each gradient either matches finite differences or is refused.
+    """
+    run = tm.build(tm.Scene.from_dict(tethered_data()))
+    names = ["tether.mu_tether", "tether.f_max", "bending.mu_bend"]
+    eq = Equilibrium(run.problem, tight(run), names)
+    c = loading(run.membrane.control_points.shape, 2)
+    with torch.no_grad():
+        engaged = eq([f64(0.5), f64(50.0), f64(82.0)])  # F_max far above the spring's force: the tether holds
+    d = float(run.problem.distances().detach()[1])
+    assert d > 0.05  # the tether is stretched
+    outcomes = {}
+    for gap in (0.05, 1e-8, -0.05):
+        values = [f64(0.5), f64(0.5 * (d + gap)), f64(82.0)]
+        theta = [v.clone().requires_grad_(True) for v in values]
+        x = eq(theta, engaged)
+        try:
+            grads = torch.autograd.grad((c * x).sum(), theta, allow_unused=True)
+        except EquilibriumError as error:
+            assert error.reason == "branch" and "branch change of the 'tether' terms" in str(error)
+            outcomes[gap] = "refused"
+            continue
+        outcomes[gap] = "engaged" if float(grads[0]) != 0.0 else "released"
+        assert float(grads[1]) == 0.0  # on either branch the equilibrium does not read F_max
+        errors = check_against_differences(eq, eq, values, grads, c, engaged)
+        for name in ("tether.mu_tether", "bending.mu_bend"):
+            implicit, fd = errors[name]
+            assert abs(implicit - fd) <= TOL * max(abs(fd), 1e-3 * abs(errors["bending.mu_bend"][1])), \
+                (gap, name, implicit, fd)
+    assert outcomes[0.05] == "engaged" and outcomes[1e-8] == "refused" and outcomes[-0.05] == "released"
+
+
+def test_the_trajectory_gradient_is_carried_back_through_the_steps():
+    """Three steps of a moving obstacle; each step's tangential friction reference is the last step's shape."""
+    run = tm.build(tm.Scene.from_dict(minimal_data()))
+    eq = Equilibrium(run.problem, tight(run), ["volume.mu_vol", "obstacles.points"])
+    x0 = run.membrane.control_points.detach().clone()
+    p0 = run.obstacles.points.clone()
+    move = torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64)
+    weights = [loading(x0.shape, 10 + k) for k in range(3)]
+
+    def loss(values, start):
+        mu_vol, start_point = values
+        steps = [{"volume.mu_vol": mu_vol, "obstacles.points": start_point + k * move} for k in range(3)]
+        states = trajectory(eq, steps, start)
+        return sum((w * x).sum() for w, x in zip(weights, states))
+
+    values = [f64(1e-5), p0]
+    theta = [v.clone().requires_grad_(True) for v in values]
+    start = x0.clone().requires_grad_(True)  # the start shape: the first step's friction reference
+    grads = torch.autograd.grad(loss(theta, start), theta + [start])
+    for i in range(2):
+        d = [torch.zeros_like(v) for v in values]
+        d[i] = direction_of(values[i])
+        h = STEP * (float(values[i]) if values[i].dim() == 0 else 1.0)
+        with torch.no_grad():
+            fd = directional_difference(lambda v: float(loss(v, x0)), values, d, h)
+        assert relative_error(float((grads[i] * d[i]).sum()), fd) <= TOL, (eq.names[i], float((grads[i] * d[i]).sum()), fd)
+    # the start shape enters through the friction reference alone: a move of the start along a direction
+    direction = loading(x0.shape, 20) * 1e-2
+    with torch.no_grad():
+        fd = (float(loss(values, x0 + STEP * direction)) - float(loss(values, x0 - STEP * direction))) / (2 * STEP)
+    assert abs(fd) > 1e-8  # the start shape matters, through the first step's friction reference
+    assert relative_error(float((grads[2] * direction).sum()), fd) <= TOL
+
+
+def test_parameters_are_named_and_checked():
+    run = tm.build(tm.Scene.from_dict(minimal_data()))
+    with pytest.raises(KeyError, match="no term 'tension'; the terms are"):
+        Equilibrium(run.problem, run.settings, ["tension.sigma"])
+    with pytest.raises(KeyError, match="has no number or tensor attribute 'kappa'"):
+        Equilibrium(run.problem, run.settings, ["bending.kappa"])
+    eq = Equilibrium(run.problem, run.settings, ["obstacles.points"])
+    with pytest.raises(ValueError, match=r"'obstacles.points' needs a tensor of shape \(1, 3\)"):
+        eq([torch.zeros(3, dtype=torch.float64)])
+    assert isinstance(run.problem.energy.terms["bending"].mu_bend, float)  # the terms keep their floats

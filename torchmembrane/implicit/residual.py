@@ -69,46 +69,17 @@ class Linearization:
         self.theta = [v.detach().clone().requires_grad_(True) for v in values]
         self.x_prev = None if x_prev is None else x_prev.detach().clone().requires_grad_(True)
         with binding.bound(self.theta):
-            frozen, shift, images = evaluate_with(problem, x_frz, self._frozen_state)
             refs = {}
             if self.x_prev is not None:
-                start = evaluate_with(problem, self.x_prev, lambda: problem.membrane(second_order=False))
-                for effect in problem.effects:
-                    refs.update(effect.solve_references(start))
+                refs = start_references(problem, self.x_prev)
             if not refs:
                 self.x_prev = None  # nothing of the start shape enters the equilibrium
-            total = evaluate_with(problem, x_cur, lambda: self._energy(frozen, shift, images), refs)
-            (grad,) = torch.autograd.grad(total, x_cur, create_graph=True)
+            grad = frozen_state_gradient(problem, x_cur, x_frz, refs)
         self.residual = torch.einsum("jc,jkc->jk", grad.reshape(-1, 3), self.directions).reshape(-1)  # (n,)
 
     @property
     def size(self) -> int:
         return self.u.numel()
-
-    def _frozen_state(self):
-        """(frozen geometry, frozen boundary), the contact shift delta (M, 2) and the images (M, 3) at x_frz."""
-        problem = self.problem
-        mem, req = problem.membrane, problem.requires
-        geometry = mem(second_order=False) if "frozen_geometry" in req else None
-        boundary = mem.boundary(problem.points_per_cell) if "frozen_boundary" in req else None
-        shift = images = None
-        contact = problem.contact
-        if "distances" in req and contact is not None and contact.params.shape[0]:
-            points = problem.obstacles.points  # (M, 3), the parameter itself where theta holds them
-            images = points - (points.detach() - contact.images)
-            shift = contact_shift(mem.evaluate_points(contact.basis), images, contact.params, mem.grid.L2)
-        return (geometry, boundary), shift, images
-
-    def _energy(self, frozen, shift, images) -> torch.Tensor:
-        problem = self.problem
-        mem = problem.membrane
-        geometry = mem(second_order=problem.second_order)
-        distances = None
-        if shift is not None:
-            at = mem.evaluate_points(shifted_basis(problem.contact.basis, shift))
-            distances = _distance.normal_plane_distance(at.points, at.normals, images)
-        total, _ = problem.energy(problem.inputs(geometry, distances=distances, frozen=frozen))
-        return total
 
     def transpose_product(self, v: torch.Tensor) -> torch.Tensor:
         """J^T v (n,) for v (n,)."""
@@ -121,3 +92,50 @@ class Linearization:
         grads = torch.autograd.grad(self.residual, inputs, v, retain_graph=True, allow_unused=True)
         theta = list(grads[:len(self.theta)])
         return theta, (grads[-1] if self.x_prev is not None else None)
+
+
+def start_references(problem, x_prev: torch.Tensor) -> dict:
+    """The references a solve sets at its start (Effect.solve_references), as functions of its start shape."""
+    start = evaluate_with(problem, x_prev, lambda: problem.membrane(second_order=False))
+    refs = {}
+    for effect in problem.effects:
+        refs.update(effect.solve_references(start))
+    return refs
+
+
+def frozen_state_gradient(problem, x_cur: torch.Tensor, x_frz: torch.Tensor, refs: dict | None = None) -> torch.Tensor:
+    """G = dE/dX_cur (C1, C2, 3) with the frozen state evaluated at x_frz, differentiable in both (create_graph).
+
+    The frozen shape M*(x_frz), the contact points s*(x_frz) (one Newton correction at the frozen
+    projection, contacts.contact_shift) and the references ``refs`` replace the problem's frozen ones.
+    """
+    frozen, shift, images = evaluate_with(problem, x_frz, lambda: _frozen_state(problem))
+    total = evaluate_with(problem, x_cur, lambda: _energy(problem, frozen, shift, images), refs)
+    (grad,) = torch.autograd.grad(total, x_cur, create_graph=True)
+    return grad
+
+
+def _frozen_state(problem):
+    """(frozen geometry, frozen boundary), the contact shift delta (M, 2) and the images (M, 3) at the current X."""
+    mem, req = problem.membrane, problem.requires
+    geometry = mem(second_order=False) if "frozen_geometry" in req else None
+    boundary = mem.boundary(problem.points_per_cell) if "frozen_boundary" in req else None
+    shift = images = None
+    contact = problem.contact
+    if "distances" in req and contact is not None and contact.params.shape[0]:
+        points = problem.obstacles.points  # (M, 3), the parameter itself where theta holds them
+        images = points - (points.detach() - contact.images)
+        shift = contact_shift(mem.evaluate_points(contact.basis), images, contact.params, mem.grid.L2)
+    return (geometry, boundary), shift, images
+
+
+def _energy(problem, frozen, shift, images) -> torch.Tensor:
+    """The total energy at the current X with the given frozen state and contact shift."""
+    mem = problem.membrane
+    geometry = mem(second_order=problem.second_order)
+    distances = None
+    if shift is not None:
+        at = mem.evaluate_points(shifted_basis(problem.contact.basis, shift))
+        distances = _distance.normal_plane_distance(at.points, at.normals, images)
+    total, _ = problem.energy(problem.inputs(geometry, distances=distances, frozen=frozen))
+    return total

@@ -1,0 +1,267 @@
+"""Recover the bending modulus and the tension from a measured tube, with implicit gradients.
+
+    python experiments/inverse_tube.py --out DIR [--n 9] [--heights 10 20 30 40] [--noise 0]
+                                       [--max-iter 20] [--seed 0]
+
+The "measurement": the tube scene (experiments/tube_probe.py: a 500 x 500 nm sheet under tension,
+24 tethered anchors, an obstacle pushed up from the centre) solved at a hidden kappa = 82 pN nm and
+sigma = 0.02 pN/nm, the obstacle raised to each of ``--heights`` in turn (a quasistatic trajectory,
+each step started from the last one's shape), gives
+
+* the force-height curve F(z_k): the push of the obstacle on the membrane at each height, pN;
+* the radius profile R_j at the last height: the mean distance from the axis of the membrane at the
+  levels z_j = f_j z_K (f_j = 0.3 .. 0.8), each a surface integral with a Gaussian window of 3 nm,
+      R_j = int rho K(z - z_j) dA / int K(z - z_j) dA,
+  plus, with ``--noise``, Gaussian noise of that many nm on every R_j.
+
+The fit starts 30 % off (kappa 1.3 kappa_true, sigma 0.7 sigma_true) and minimizes
+
+    L = sum_k (F_k - F_k^m)^2 / (1 pN)^2 + sum_j (R_j - R_j^m)^2 / (1 nm)^2
+
+over u = 5 (ln kappa, ln sigma) with torch.optim.LBFGS (strong Wolfe), every evaluation a full
+trajectory of solves whose gradient comes from torchmembrane.implicit (one adjoint solve per step).
+
+Solves.  Newton's method with the exact Hessian in the normal coordinates of the tube scene.  The
+implicit gradient is the derivative in the chart of every step's solution (torchmembrane.implicit.chart):
+the fit therefore solves each step in the chart held at that step's reference solution, the trajectory
+at the starting guess (its equilibria are those of the scene's solver, in the charts the gradient
+differentiates), so the loss it minimizes is a smooth function whose gradient is exact.  The
+measurement is the simulation itself (re-based normal coordinates) at the hidden values.
+
+Writes DIR/summary.json (kappa_true, sigma_true, kappa_fit, sigma_fit in pN nm and pN/nm; fd_rel_error,
+the largest relative difference between the implicit gradient and central differences of full
+trajectories at the start; gradient_cost, one gradient's wall time over one forward trajectory's;
+wall_time in s; the loss history, the measured and fitted curves) and DIR/inverse_tube.png.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from tube_probe import KAPPA, L, SIGMA, tube_scene  # noqa: E402
+
+from torchmembrane.implicit import Equilibrium, directional_difference  # noqa: E402
+from torchmembrane.implicit.finite_difference import relative_error  # noqa: E402
+from torchmembrane.implicit.residual import evaluate_with  # noqa: E402
+from torchmembrane.simulation.build import build  # noqa: E402
+
+LEVELS = (0.3, 0.4, 0.5, 0.6, 0.7, 0.8)  # radius levels, fractions of the last height
+WINDOW = 3.0  # nm, the Gaussian window of a level
+SCALE = 5.0  # the unknowns are u = SCALE ln theta: LBFGS's first step, of unit length in u, moves ln theta by 0.2
+START_OFF = (1.3, 0.7)  # the fit starts at kappa 1.3 kappa_true, sigma 0.7 sigma_true
+
+
+class TubeModel:
+    """The tube scene's trajectory through ``heights`` as a differentiable function of (kappa, sigma).
+
+    Args:
+        n: grid points per side.
+        heights: (K,) obstacle heights in nm, in order.
+    """
+
+    def __init__(self, n: int, heights):
+        self.run = build(tube_scene(n, 10.0, float(heights[-1])))
+        self.problem = self.run.problem
+        self.heights = list(heights)
+        s = self.run.settings.model_copy(update=dict(method="newton", newton_shift=1e-12, grad_tol=5e-9,
+                                                     fixed_point_tol=1e-8, max_outer=300, reparametrize=False))
+        self.settings = s
+        names = ["bending.mu_bend", "tension.sigma", "obstacles.points"]
+        self.rebased = Equilibrium(self.problem, s, names)
+        self.held = Equilibrium(self.problem, s, names, hold_chart=True)
+        self.flat = self.run.membrane.control_points.detach().clone()
+        self.points = self.run.obstacles.points.clone()
+        self.references = None  # the held charts' base shapes, one per height
+
+    def obstacle_points(self, z: float) -> torch.Tensor:
+        points = self.points.clone()
+        points[0, 2] = z
+        return points
+
+    def trajectory(self, kappa: torch.Tensor, sigma: torch.Tensor, held: bool) -> list:
+        """[(X_k, contact points of X_k)] for every height; ``held``: each step in the chart of its reference."""
+        out, x = [], self.flat
+        for k, z in enumerate(self.heights):
+            theta = {"bending.mu_bend": kappa, "tension.sigma": sigma, "obstacles.points": self.obstacle_points(z)}
+            if held:
+                x = self.held(theta, self.references[k])
+            else:
+                x = self.rebased(theta, x.detach())
+            out.append((x, self.problem.contact))
+        return out
+
+    def set_references(self, kappa: float, sigma: float) -> None:
+        """The held charts: the scene's own trajectory (re-based solves) at (kappa, sigma)."""
+        with torch.no_grad():
+            states = self.trajectory(torch.tensor(kappa, dtype=torch.float64),
+                                     torch.tensor(sigma, dtype=torch.float64), held=False)
+        self.references = [x.detach().clone() for x, _ in states]
+
+    def observe(self, states) -> tuple[torch.Tensor, torch.Tensor]:
+        """(forces (K,) pN, radii (J,) nm), differentiable in the states."""
+        problem, mem = self.problem, self.run.membrane
+        mu_push = problem.energy.terms["push"].mu_push
+        forces = []
+        for x, contact in states:
+            at = evaluate_with(problem, x, lambda: mem.evaluate_points(contact.basis))
+            d = ((at.points[0] - contact.images[0]) * at.normals[0]).sum()  # the obstacle's distance at s*
+            forces.append(2 * mu_push * torch.clamp(-d, min=0.0))
+        x, _ = states[-1]
+        geo = evaluate_with(problem, x, lambda: mem(second_order=False))
+        rho = torch.linalg.vector_norm(geo.points[:, :2] - L / 2, dim=1)
+        radii = []
+        for f in LEVELS:
+            window = torch.exp(-0.5 * ((geo.points[:, 2] - f * self.heights[-1]) / WINDOW) ** 2) * geo.weights
+            radii.append((window * rho).sum() / window.sum())
+        return torch.stack(forces), torch.stack(radii)
+
+
+def loss_of(forces, radii, measured) -> torch.Tensor:
+    f_m, r_m = measured
+    return ((forces - f_m) ** 2).sum() + ((radii - r_m) ** 2).sum()
+
+
+def fit(model: TubeModel, measured, start, max_iter: int, echo=print) -> dict:
+    """LBFGS over (ln kappa, ln sigma) from ``start``; the fitted values, the history and the gradient costs."""
+    log_theta = torch.tensor([SCALE * math.log(start[0]), SCALE * math.log(start[1])], dtype=torch.float64,
+                             requires_grad=True)
+    optimizer = torch.optim.LBFGS([log_theta], lr=1.0, max_iter=max_iter, line_search_fn="strong_wolfe",
+                                  tolerance_grad=1e-12, tolerance_change=1e-14, history_size=10)
+    history, costs = [], []
+
+    def closure():
+        optimizer.zero_grad()
+        begin = time.perf_counter()
+        theta = torch.exp(log_theta / SCALE)
+        states = model.trajectory(theta[0], theta[1], held=True)
+        forward = time.perf_counter() - begin
+        loss = loss_of(*model.observe(states), measured)
+        begin = time.perf_counter()
+        loss.backward()
+        costs.append((time.perf_counter() - begin) / forward)
+        history.append({"loss": float(loss), "kappa": float(theta[0].detach()), "sigma": float(theta[1].detach())})
+        echo(f"evaluation {len(history):3d}: loss {float(loss):.4e}  kappa {history[-1]['kappa']:.4f} pN nm  "
+             f"sigma {history[-1]['sigma']:.6f} pN/nm")
+        return loss
+
+    optimizer.step(closure)
+    kappa, sigma = (float(v) for v in torch.exp(log_theta.detach() / SCALE))
+    return {"kappa": kappa, "sigma": sigma, "history": history, "costs": costs}
+
+
+def check_gradient(model: TubeModel, measured, start, step: float = 1e-3) -> tuple[float, float]:
+    """(largest relative error of the implicit gradient against central differences of full trajectories,
+    one gradient's wall time over one forward trajectory's), at ``start``."""
+    values = [torch.tensor(v, dtype=torch.float64) for v in start]
+    theta = [v.clone().requires_grad_(True) for v in values]
+    begin = time.perf_counter()
+    states = model.trajectory(theta[0], theta[1], held=True)
+    forward = time.perf_counter() - begin
+    loss = loss_of(*model.observe(states), measured)
+    begin = time.perf_counter()
+    grads = torch.autograd.grad(loss, theta)
+    cost = (time.perf_counter() - begin) / forward
+
+    def full(v):
+        with torch.no_grad():
+            return float(loss_of(*model.observe(model.trajectory(v[0], v[1], held=True)), measured))
+
+    worst = 0.0
+    for i in range(2):
+        direction = [torch.zeros_like(v) for v in values]
+        direction[i] = torch.ones_like(values[i])
+        fd = directional_difference(full, values, direction, step * float(values[i]))
+        worst = max(worst, relative_error(float(grads[i]), fd))
+    return worst, cost
+
+
+def figure(path: Path, model: TubeModel, measured, fitted, start_curves, history) -> None:
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(13.0, 4.0))
+    ax = fig.add_subplot(1, 3, 1)
+    ax.plot(model.heights, measured[0].numpy(), "ko", label="measured")
+    ax.plot(model.heights, start_curves[0].numpy(), "C1--", label="start")
+    ax.plot(model.heights, fitted[0].numpy(), "C0-", label="fit")
+    ax.set(xlabel="obstacle height z (nm)", ylabel="force F (pN)", title="force-height curve")
+    ax.legend()
+    ax = fig.add_subplot(1, 3, 2)
+    levels = np.asarray(LEVELS) * model.heights[-1]
+    ax.plot(levels, measured[1].numpy(), "ko", label="measured")
+    ax.plot(levels, start_curves[1].numpy(), "C1--", label="start")
+    ax.plot(levels, fitted[1].numpy(), "C0-", label="fit")
+    ax.set(xlabel="level z (nm)", ylabel="radius R (nm)", title=f"radius profile at z = {model.heights[-1]:g} nm")
+    ax.legend()
+    ax = fig.add_subplot(1, 3, 3)
+    ax.semilogy([h["loss"] for h in history], "o-", ms=3)
+    ax.set(xlabel="evaluation", ylabel="loss", title="loss history (LBFGS)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--n", type=int, default=9, help="grid points per side")
+    parser.add_argument("--heights", type=float, nargs="+", default=[10.0, 20.0, 30.0, 40.0], help="nm")
+    parser.add_argument("--noise", type=float, default=0.0, help="nm of Gaussian noise on the measured radii")
+    parser.add_argument("--max-iter", type=int, default=20, help="LBFGS iterations")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+    if args.n < 5:
+        parser.error(f"--n must be at least 5, got {args.n}")
+    if not all(b > a for a, b in zip(args.heights, args.heights[1:])) or args.heights[0] <= 0:
+        parser.error(f"--heights must be positive and increasing, got {args.heights}")
+    if args.noise < 0:
+        parser.error(f"--noise must be >= 0, got {args.noise}")
+    torch.set_num_threads(1)
+    begin = time.perf_counter()
+    model = TubeModel(args.n, args.heights)
+    start = (START_OFF[0] * KAPPA, START_OFF[1] * SIGMA)
+    model.set_references(*start)  # the charts: the scene's own trajectory at the starting guess
+    with torch.no_grad():  # the measurement: the equilibria at the hidden values, in the same charts
+        states = model.trajectory(torch.tensor(KAPPA, dtype=torch.float64), torch.tensor(SIGMA, dtype=torch.float64),
+                                  held=True)
+        forces, radii = model.observe(states)
+    noise = torch.randn(radii.shape, generator=torch.Generator().manual_seed(args.seed), dtype=torch.float64)
+    measured = (forces.detach(), (radii + args.noise * noise).detach())
+    print(f"measured: forces {[round(float(f), 4) for f in forces]} pN, radii {[round(float(r), 2) for r in radii]} nm")
+    fd_error, cost = check_gradient(model, measured, start)
+    print(f"implicit gradient against central differences of full trajectories: {fd_error:.2e}; "
+          f"one gradient costs {cost:.3f} forward trajectories")
+    with torch.no_grad():
+        start_curves = model.observe(model.trajectory(torch.tensor(start[0], dtype=torch.float64), torch.tensor(start[1], dtype=torch.float64), held=True))
+    result = fit(model, measured, start, args.max_iter)
+    with torch.no_grad():
+        fitted = model.observe(model.trajectory(torch.tensor(result["kappa"], dtype=torch.float64),
+                                                torch.tensor(result["sigma"], dtype=torch.float64), held=True))
+    summary = {
+        "kappa_true": KAPPA, "sigma_true": SIGMA, "kappa_fit": result["kappa"], "sigma_fit": result["sigma"],
+        "kappa_rel_error": abs(result["kappa"] / KAPPA - 1), "sigma_rel_error": abs(result["sigma"] / SIGMA - 1),
+        "fd_rel_error": fd_error, "gradient_cost": cost,
+        "gradient_cost_fit": float(np.median(result["costs"])),
+        "n": args.n, "heights": args.heights, "noise": args.noise, "seed": args.seed,
+        "start": {"kappa": start[0], "sigma": start[1]},
+        "measured": {"forces": measured[0].tolist(), "radii": measured[1].tolist()},
+        "fitted": {"forces": fitted[0].tolist(), "radii": fitted[1].tolist()},
+        "loss_history": result["history"],
+    }
+    args.out.mkdir(parents=True, exist_ok=True)
+    figure(args.out / "inverse_tube.png", model, measured, fitted, start_curves, result["history"])
+    summary["wall_time"] = time.perf_counter() - begin
+    (args.out / "summary.json").write_text(json.dumps(summary, indent=1))
+    print(f"kappa {result['kappa']:.4f} (true {KAPPA}), sigma {result['sigma']:.6f} (true {SIGMA}); "
+          f"{summary['wall_time']:.0f} s; wrote {args.out / 'summary.json'} and inverse_tube.png")
+    return summary
+
+
+if __name__ == "__main__":
+    main()

@@ -122,6 +122,15 @@ BENCHMARKS: list[Benchmark] = [
         args=("--counts", "100", "1000", "10000", "--steps", "3"),
         quick_args=("--quick",),
     ),
+    Benchmark(
+        "implicit",
+        "bench_implicit.py",
+        "One gradient through an equilibrium (issue 19) on the minimal scene, six parameters: the implicit "
+        "adjoint's backward pass (torchmembrane.implicit) against differentiating by unrolling the Newton "
+        "solver, in units of one forward solve, and how far the unrolled gradient is from the implicit one.",
+        args=("--sizes", "9", "13", "17"),
+        quick_args=("--quick",),
+    ),
 ]
 
 

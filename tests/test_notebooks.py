@@ -23,7 +23,7 @@ def kernel_path(tmp_path_factory, request):
     return prefix / "share" / "jupyter"
 
 
-@pytest.mark.parametrize("name", ["quickstart", "energy_tour", "run_analysis", "sweep_analysis"])
+@pytest.mark.parametrize("name", ["quickstart", "energy_tour", "run_analysis", "sweep_analysis", "inverse_minimal"])
 def test_notebook_runs_top_to_bottom(name, kernel_path, tmp_path, monkeypatch):
     monkeypatch.setenv("JUPYTER_PATH", str(kernel_path))
     monkeypatch.setenv("MPLBACKEND", "module://matplotlib_inline.backend_inline")
@@ -35,5 +35,5 @@ def test_notebook_runs_top_to_bottom(name, kernel_path, tmp_path, monkeypatch):
     errors = [o for cell in code for o in cell.outputs if o.output_type == "error"]
     assert not errors
     images = [o for cell in code for o in cell.outputs if "image/png" in o.get("data", {})]
-    if name in ("quickstart", "run_analysis", "sweep_analysis"):
+    if name in ("quickstart", "run_analysis", "sweep_analysis", "inverse_minimal"):
         assert images, "the notebook shows no figure"

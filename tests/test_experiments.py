@@ -136,3 +136,24 @@ def test_tethered_obstacles_script_refuses_a_used_folder_and_names_unconverged_s
     assert experiment.exit_code({"unconverged_steps": [3]}) == 3
     assert experiment.exit_code({"stopped": True, "signal": "SIGTERM"}) == 143
     assert experiment.exit_code({"unconverged_steps": []}) == 0
+
+
+def test_inverse_tube_recovers_kappa_and_sigma(tmp_path):
+    """experiments/inverse_tube.py on two heights: summary.json with its keys, kappa and sigma within 1 %, the
+    implicit gradient within 1e-5 of central differences of full trajectories, and a figure."""
+    import json
+
+    import matplotlib.image
+
+    out = tmp_path / "inverse"
+    subprocess.run([sys.executable, str(ROOT / "experiments" / "inverse_tube.py"), "--out", str(out), "--n", "9",
+                    "--heights", "10", "20", "--max-iter", "12"], check=True, capture_output=True, timeout=600)
+    summary = json.loads((out / "summary.json").read_text())
+    for key in ("kappa_true", "sigma_true", "kappa_fit", "sigma_fit", "fd_rel_error", "gradient_cost", "wall_time",
+                "loss_history"):
+        assert key in summary, key
+    assert abs(summary["kappa_fit"] / summary["kappa_true"] - 1) <= 0.01
+    assert abs(summary["sigma_fit"] / summary["sigma_true"] - 1) <= 0.01
+    assert summary["fd_rel_error"] <= 1e-5
+    assert summary["loss_history"][-1]["loss"] < 1e-6 * summary["loss_history"][0]["loss"]
+    assert matplotlib.image.imread(out / "inverse_tube.png").shape[0] > 100

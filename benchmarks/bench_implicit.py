@@ -37,9 +37,6 @@ def main(argv=None) -> None:
         os.environ[var] = str(args.threads)
 
     import time
-    import tomllib
-    from pathlib import Path
-
     import torch
 
     import torchmembrane as tm
@@ -48,20 +45,14 @@ def main(argv=None) -> None:
     from torchmembrane.implicit.residual import frozen_state_gradient
     from torchmembrane.simulation.coordinates import ControlPointCoordinates
     from torchmembrane.simulation.solver import force_scale
+    from torchmembrane.testing import pushed_minimal_data
 
     torch.set_num_threads(args.threads)
-    root = Path(__file__).resolve().parents[1]
     sizes = [7] if args.quick else args.sizes
     names = ["bending.mu_bend", "volume.mu_vol", "pull.mu_pull", "push.mu_push", "area.mu_area", "obstacles.points"]
 
     def scene(n):
-        data = tomllib.loads((root / "experiments" / "scenes" / "minimal.toml").read_text())
-        data["membrane"].update(n1=n, n2=n, q=2)
-        data["obstacles"][0]["position"] = [200.0, 200.0, 3.0]
-        data["effects"]["push"]["mu_push"] = 10.0
-        data["effects"]["pull"] = {"mu_pull": 0.05}
-        data.pop("output", None)
-        return tm.Scene.from_dict(data)
+        return tm.Scene.from_dict(pushed_minimal_data(n))
 
     class _Solve(torch.autograd.Function):
         """v -> H^-1 v with a detached sparse LU; H symmetric, so the backward applies it again."""

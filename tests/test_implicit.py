@@ -4,7 +4,6 @@ Hessian, a contact at a tether's cap) and the gradient of a trajectory."""
 from __future__ import annotations
 
 import sys
-import tomllib
 from pathlib import Path
 
 import pytest
@@ -13,6 +12,7 @@ import torch
 import torchmembrane as tm
 from torchmembrane.implicit import Equilibrium, EquilibriumError, directional_difference, trajectory
 from torchmembrane.implicit.finite_difference import relative_error
+from torchmembrane.testing import pushed_minimal_data
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "experiments"))
@@ -27,14 +27,7 @@ def f64(value) -> torch.Tensor:
 
 
 def minimal_data(n: int = 9) -> dict:
-    """The minimal scene on a small grid, the obstacle already pushing, a rear pull and a softer push."""
-    data = tomllib.loads((ROOT / "experiments" / "scenes" / "minimal.toml").read_text())
-    data["membrane"].update(n1=n, n2=n, q=2)
-    data["obstacles"][0]["position"] = [200.0, 200.0, 3.0]
-    data["effects"]["push"]["mu_push"] = 10.0
-    data["effects"]["pull"] = {"mu_pull": 0.05}
-    data.pop("output", None)
-    return data
+    return pushed_minimal_data(n)
 
 
 def tight(run, **extra):

@@ -11,6 +11,8 @@ The public API (everything else is private machinery):
     effects           Effect, register_effect, EFFECTS, BuildContext, HessianShare, Config
     processes         Process, Event, StepContext
     sweeps            run_sweep (torchmembrane.sweep: plan, index, figure), imported on first use
+    gradients         torchmembrane.implicit: Equilibrium (a solve autograd differentiates by the implicit
+                      function theorem), trajectory, EquilibriumError
 
 A new effect is an :class:`Effect` subclass with a pydantic :class:`Config`, registered with
 :func:`register_effect`; a scene switches it on with ``[effects.<name>]`` and, when the effect

@@ -59,3 +59,19 @@ def rigidly_moved(membrane: Membrane, angle: float, shift) -> Membrane:
     """A copy of ``membrane`` rotated about x by ``angle`` and translated by ``shift`` (3,)."""
     x = rotate_about_x(membrane.control_points.detach(), angle) + torch.as_tensor(shift, dtype=membrane.control_points.dtype)
     return membrane.like(x)
+
+
+def pushed_minimal_data(n: int = 9) -> dict:
+    """The minimal scene (experiments/scenes/minimal.toml, a source checkout) as a dict on an n x n grid, q = 2,
+    the obstacle pushing from the start (z = 3 nm), a softer push (mu_push = 10 pN/nm) and a rear pull
+    (mu_pull = 0.05 pN/nm): every kind of term the implicit gradient differentiates (tests, benchmarks)."""
+    import tomllib
+    from pathlib import Path
+
+    data = tomllib.loads((Path(__file__).resolve().parents[1] / "experiments" / "scenes" / "minimal.toml").read_text())
+    data["membrane"].update(n1=n, n2=n, q=2)
+    data["obstacles"][0]["position"] = [200.0, 200.0, 3.0]
+    data["effects"]["push"]["mu_push"] = 10.0
+    data["effects"]["pull"] = {"mu_pull": 0.05}
+    data.pop("output", None)
+    return data

@@ -5,8 +5,7 @@
 
 The "measurement": the tube scene (experiments/tube_probe.py: a 500 x 500 nm sheet under tension,
 24 tethered anchors, an obstacle pushed up from the centre) solved at a hidden kappa = 82 pN nm and
-sigma = 0.02 pN/nm, the obstacle raised to each of ``--heights`` in turn (a quasistatic trajectory,
-each step started from the last one's shape), gives
+sigma = 0.02 pN/nm, the obstacle raised to each of ``--heights`` in turn, gives
 
 * the force-height curve F(z_k): the push of the obstacle on the membrane at each height, pN;
 * the radius profile R_j at the last height: the mean distance from the axis of the membrane at the
@@ -22,11 +21,12 @@ over u = 5 (ln kappa, ln sigma) with torch.optim.LBFGS (strong Wolfe), every eva
 trajectory of solves whose gradient comes from torchmembrane.implicit (one adjoint solve per step).
 
 Solves.  Newton's method with the exact Hessian in the normal coordinates of the tube scene.  The
-implicit gradient is the derivative in the chart of every step's solution (torchmembrane.implicit.chart):
-the fit therefore solves each step in the chart held at that step's reference solution, the trajectory
-at the starting guess (its equilibria are those of the scene's solver, in the charts the gradient
-differentiates), so the loss it minimizes is a smooth function whose gradient is exact.  The
-measurement is the simulation itself (re-based normal coordinates) at the hidden values.
+implicit gradient is the derivative in the chart of each solution (torchmembrane.implicit.chart; the
+re-based solver lands on a path-dependent point, docs/implicit.md), so every step is solved in a chart
+held at a reference: the scene's own trajectory (re-based solves, each step from the last) at the
+starting guess.  The measurement is solved in the same charts at the hidden values, so the loss the fit
+minimizes is one smooth function, zero at the hidden values, whose gradient the implicit pass gives
+exactly.  At the default n = 9 (62 nm cells) the obstacle pulls a tent, not yet a tube of radius R0.
 
 Writes DIR/summary.json (kappa_true, sigma_true, kappa_fit, sigma_fit in pN nm and pN/nm; fd_rel_error,
 the largest relative difference between the implicit gradient and central differences of full

@@ -9,6 +9,8 @@ time goes to:
 * filament step: the stochastic step itself (filaments.step.filament_step);
 * distances: the contact searches of the obstacles (QuasistaticProblem.contacts: the grid search
   and the projection), wherever they run (the filament process's freeze and the solver's);
+* coupled growth: the per-end elimination of the growth (filaments.growth.optimal_growth), inside
+  the solve's evaluations and freezes;
 * membrane solve: the rest of the step (the Newton iterations with their Hessians, the
   re-parametrization, the bookkeeping).
 
@@ -32,6 +34,7 @@ SCENE = ROOT / "experiments" / "scenes" / "lamellipodium.toml"
 
 def measure(count: int, steps: int, quick: bool) -> dict:
     import torchmembrane as tm
+    from torchmembrane.filaments import growth as filament_growth
     from torchmembrane.filaments import process as filament_process
     from torchmembrane.simulation.problem import QuasistaticProblem
 
@@ -42,31 +45,32 @@ def measure(count: int, steps: int, quick: bool) -> dict:
         data["membrane"].update(n1=7, n2=13)
     run = tm.build(tm.Scene.from_dict(data))
     sim = tm.Simulation(run, t_end=0.1 * (steps + 1))
-    spent = {"filament step": 0.0, "distances": 0.0}
-    original_step, original_contacts = filament_process.filament_step, QuasistaticProblem.contacts
+    timed = {"filament step": (filament_process, "filament_step"), "distances": (QuasistaticProblem, "contacts"),
+             "growth": (filament_growth, "optimal_growth")}
+    spent = {name: 0.0 for name in timed}
+    originals = {name: getattr(owner, attr) for name, (owner, attr) in timed.items()}
 
-    def timed_step(*args, **kwargs):
-        start = time.perf_counter()
-        try:
-            return original_step(*args, **kwargs)
-        finally:
-            spent["filament step"] += time.perf_counter() - start
+    def wrapper(name):
+        function = originals[name]
 
-    def timed_contacts(self):
-        start = time.perf_counter()
-        try:
-            return original_contacts(self)
-        finally:
-            spent["distances"] += time.perf_counter() - start
+        def timed_call(*args, **kwargs):
+            start = time.perf_counter()
+            try:
+                return function(*args, **kwargs)
+            finally:
+                spent[name] += time.perf_counter() - start
+        return timed_call
 
     sim.step()  # the relaxation, not timed
-    filament_process.filament_step, QuasistaticProblem.contacts = timed_step, timed_contacts
+    for name, (owner, attr) in timed.items():
+        setattr(owner, attr, wrapper(name))
     try:
         start = time.perf_counter()
         records = [sim.step() for _ in range(steps)]
         total = time.perf_counter() - start
     finally:
-        filament_process.filament_step, QuasistaticProblem.contacts = original_step, original_contacts
+        for name, (owner, attr) in timed.items():
+            setattr(owner, attr, originals[name])
     f = next(p for p in run.processes if p.name == "filaments").filaments
     per_step = {k: v / steps for k, v in spent.items()}
     per_step["membrane solve"] = total / steps - sum(per_step.values())
@@ -88,14 +92,15 @@ def main(argv=None) -> None:
     print(f"Lamellipodium scene ({'7 x 13' if args.quick else '13 x 25'}), after its relaxation, {steps} steps of "
           f"0.1 s per row, {args.threads} thread(s):\n")
     print("| filaments at t = 0 | at the end | s per simulated second | membrane solve | distances | filament step "
-          "| filament step + distances | outer iterations / step | converged |")
-    print("|---|---|---|---|---|---|---|---|---|")
+          "| coupled growth | filament step + distances | outer iterations / step | converged |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         second = 10 * r["per step"]
-        share = {k: r[k] / r["per step"] for k in ("membrane solve", "distances", "filament step")}
+        share = {k: r[k] / r["per step"] for k in ("membrane solve", "distances", "filament step", "growth")}
         print(f"| {r['count']} | {r['filaments at the end']} | {second:.1f} | {10 * r['membrane solve']:.1f} s "
               f"({share['membrane solve']:.0%}) | {10 * r['distances']:.2f} s ({share['distances']:.1%}) | "
               f"{10 * r['filament step']:.3f} s ({share['filament step']:.1%}) | "
+              f"{10 * r['growth']:.2f} s ({share['growth']:.1%}) | "
               f"{share['distances'] + share['filament step']:.1%} | {r['outer']:.1f} | {r['converged']}/{r['steps']} |")
 
 

@@ -11,9 +11,10 @@ scalars, checkpoints, meshes, figures/) and, from this script,
                              ``--behind`` nm behind the front), ``front`` (nm, y of the leading edge),
                              ``protrusion_speed`` (nm/s, of the front, between steps), ``leading_edge_curvature``
                              (1/nm, the mean k2 along the edge), ``n_tethered``, ``n_untethered``,
-                             ``n_capped``; ``orientation_hist`` ({time: {"edges", "counts"}}: the angle in
+                             ``n_capped``; ``orientation_hist`` ({time: {"edges", "counts", "time"}}: the angle in
                              the (x, y) plane between an uncapped filament and +y, within 100 nm of the front;
-                             at 60 and 120 s when the run reaches them, else at its middle and its end);
+                             at 60 and 120 s when the run reaches them, else at its middle and its end; "time"
+                             is the recorded step's, the nearest: a sub-stepped step shifts the later ones);
                              ``wall_time`` (s)
     figures/series.png       each series against time
     figures/fig8.png         snapshots at t = 0, the middle and the end (60 and 120 s for the full run): the
@@ -63,13 +64,16 @@ def filament_states(out: Path) -> list[dict]:
     return [{"time": s["time"], **s["processes"]["filaments"]} for s in read_steps(out)]
 
 
-def snapshot_times(times: list[float]) -> list[float]:
-    """The times of the orientation histograms and snapshots: 60 and 120 s if reached, else middle and end."""
+def requested_times(times: list[float]) -> list[float]:
+    """The times the histograms and snapshots are for: 60 and 120 s if reached, else the middle and the end."""
     end = times[-1]
     wanted = [t for t in (60.0, 120.0) if t <= end + 1e-9]
-    if len(wanted) < 2:
-        wanted = [end / 2, end]
-    return [min(times, key=lambda t: abs(t - w)) for w in wanted]
+    return wanted if len(wanted) == 2 else [end / 2, end]
+
+
+def snapshot_times(times: list[float]) -> list[float]:
+    """The recorded times nearest the requested ones (a sub-stepped step shifts the later steps off the dt grid)."""
+    return [min(times, key=lambda t: abs(t - w)) for w in requested_times(times)]
 
 
 def measure(out: Path, states: list[dict], behind: float) -> dict:
@@ -88,11 +92,11 @@ def measure(out: Path, states: list[dict], behind: float) -> dict:
         series["n_untethered"].append(len(status) - series["n_tethered"][-1] - series["n_capped"][-1])
     t, y = np.array(series["time"]), np.array(series["front"])
     series["protrusion_speed"] = [0.0] + (np.diff(y) / np.maximum(np.diff(t), 1e-12)).tolist()
-    hist = {}
-    for when in snapshot_times(series["time"]):
+    hist = {}  # keyed by the requested time; "time" is the recorded step's
+    for want, when in zip(requested_times(series["time"]), snapshot_times(series["time"])):
         state = states[series["time"].index(when)]
-        hist[f"{when:g}"] = orientation_histogram(state["directions"], state["ends"], state["status"] != CAPPED,
-                                                  series["front"][series["time"].index(when)])
+        hist[f"{want:g}"] = {**orientation_histogram(state["directions"], state["ends"], state["status"] != CAPPED,
+                                                     series["front"][series["time"].index(when)]), "time": when}
     series["orientation_hist"] = hist
     series["thickness_behind"] = behind
     return series
@@ -133,7 +137,7 @@ def plot_orientations(out: Path, hist: dict) -> Path:
     ax = fig.subplots()
     for when, h in hist.items():
         edges = np.array(h["edges"])
-        ax.step(edges[:-1], h["counts"], where="post", label=f"t = {when} s")
+        ax.step(edges[:-1], h["counts"], where="post", label=f"t = {h['time']:g} s")
     ax.set_xlabel("angle to the protrusion direction +y in the (x, y) plane (degrees)")
     ax.set_ylabel("uncapped filaments within 100 nm of the front")
     ax.set_xlim(-180, 180)

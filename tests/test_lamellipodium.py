@@ -325,7 +325,9 @@ def test_the_experiment_writes_its_summary_figures_meshes_and_histograms(tmp_pat
     assert summary["thickness"][0] == pytest.approx(180.0, rel=0.15)  # 2 x 90 nm at the start, relaxed on 7 x 13
     assert all(a + b + c >= 16 for a, b, c in zip(summary["n_tethered"], summary["n_untethered"],
                                                      summary["n_capped"]))
-    assert set(summary["orientation_hist"]) in ({"0.1", "0.3"}, {"0.2", "0.3"})  # the recorded times nearest 0.15, 0.3
+    assert set(summary["orientation_hist"]) == {"0.15", "0.3"}  # the requested times, the middle and the end
+    assert summary["orientation_hist"]["0.15"]["time"] in (0.1, 0.2)  # the recorded step nearest 0.15 s
+    assert summary["orientation_hist"]["0.3"]["time"] == 0.3
     for name in ("series", "fig8", "orientation"):
         with Image.open(out / "figures" / f"{name}.png") as image:
             assert image.size[0] > 400 and len(np.unique(np.asarray(image.convert("L")))) > 20

@@ -237,8 +237,11 @@ def test_a_killed_worker_costs_nothing_every_run_equals_the_same_run_made_alone(
 
 @pytest.mark.slow  # about 60 s on two cores (each of the two sweeps starts its cluster)
 def test_a_stopped_sweep_restarts_without_recomputing_finished_runs_and_resumes_the_others(tmp_path):
-    scene = scene_file(tmp_path / "scene", t_end=2.5)  # 26 steps of about 0.25 s: a run outlives the workers'
-    vary = ["effects.bending.mu_bend=60,70,82"]              # 4 s of grace when the cluster closes
+    # 26 steps on the shipped 17 x 17 grid, about 0.4 s each: a run outlives the workers' 4 s of grace when the
+    # cluster closes (on 9 x 9, at 0.17 s a step on an idle machine, a run stopped at its third step finished
+    # within the grace, and none was left to resume)
+    scene = scene_file(tmp_path / "scene", t_end=2.5, n1=17, n2=17)
+    vary = ["effects.bending.mu_bend=60,70,82"]
     plan = plan_sweep(scene, vary)
     out = tmp_path / "sweep"
     command = [*CLI, "sweep", str(scene), "--vary", vary[0], "--out", str(out), "--workers", "2", "--no-progress"]
@@ -264,7 +267,7 @@ def test_a_stopped_sweep_restarts_without_recomputing_finished_runs_and_resumes_
     assert started
 
     again = subprocess.run(command, capture_output=True, text=True, timeout=300)
-    assert again.returncode == 0, again.stderr
+    assert again.returncode in (0, 3), again.stderr  # 3: done, with unconverged steps (17 x 17 near t = 2.5 s)
     assert json.loads(again.stdout)["done"] == len(plan.runs)
     assert list(read_index(out)["status"]) == ["done"] * len(plan.runs)
     for f, (mtime, records) in finished.items():  # not recomputed

@@ -18,7 +18,8 @@ from torchmembrane.config import SceneError
 from torchmembrane.filaments import (CAPPED, TETHERED, UNTETHERED, ActinConfig, Filaments, branch_directions,
                                      event_probability, filament_step, mean_azimuth, orientation_angles,
                                      polymerization_rate, substeps_needed, tethered_density)
-from torchmembrane.filaments.rates import contact_force, implicit_growth
+from torchmembrane.filaments.growth import ContactLaw, optimal_growth
+from torchmembrane.filaments.rates import contact_force
 
 X_MAX, BAND = 1000.0, 300.0
 SDS = 4.0  # the statistical tolerance, in standard deviations
@@ -308,7 +309,7 @@ def test_the_contact_force_is_minus_the_derivative_of_the_push_and_tether_energi
 
 
 def _law(mu_push=1.0, mu_tether=1.0, f_max=2.0):
-    return lambda d, tethered: contact_force(d, tethered, mu_push, mu_tether, f_max)
+    return ContactLaw(mu_push, mu_tether, f_max)
 
 
 def test_implicit_growth_far_from_the_membrane_is_the_explicit_step():
@@ -332,18 +333,17 @@ def test_implicit_growth_solves_its_equation_and_stalls_at_the_membrane():
     cosine = torch.tensor([1.0, 1.0, 0.5, -0.3, 1.0], dtype=torch.float64)
     tethered = torch.tensor([False, False, False, False, True])
     law = _law()
-    g = implicit_growth(lambda d: law(d, tethered), distance, cosine, h, l, config.k_p_max, config.gamma,
-                        config.f_stall, config.kT)
+    g, _ = optimal_growth(law, distance, tethered, cosine, h, config)
     for i in range(5):  # each root found another way, by Brent's method on the scalar equation
         def residual(x, i=i):
             x = torch.tensor([x], dtype=torch.float64)
-            force = law(distance[i:i + 1] - x * cosine[i], tethered[i:i + 1])
+            force = law.force(distance[i:i + 1] - x * cosine[i], tethered[i:i + 1])
             return float(x - h * l * polymerization_rate(force, l * cosine[i:i + 1], config.k_p_max, config.gamma,
                                                          config.f_stall, config.kT))
         assert float(g[i]) == pytest.approx(scipy.optimize.brentq(residual, 0.0, h * l * config.k_p_max,
                                                                   xtol=1e-14), abs=1e-11)
     free = h * l * config.k_p_max  # 32.4 nm: how far the explicit step would push an end into the membrane
-    force = law(distance - g * cosine, tethered)
+    force = law.force(distance - g * cosine, tethered)
     assert 0.5 * config.f_stall < float(force[0]) < 1.5 * config.f_stall and float(g[0]) < 2.0  # stalled
     assert 3.0 < float(g[1]) < 3.0 + float(g[0])  # 3 nm free, then into the membrane, less deep: its force
     # must slow a growth of over 3 nm in the step, not of g[0]

@@ -49,7 +49,7 @@ class FilamentProcess(Process):
         band_width: L (nm) in the branching rate (the band's width, or L2 without a band).
         steer_rear: set the rear term's direction from the mean azimuth (paper eq. 9) every step.
         leave_at_rear: filaments behind the rear boundary leave the piece (the module docstring).
-        force_law: ``(d, tethered) -> F`` for the implicit growth (:func:`contact_law`); None: explicit.
+        force_law: the ContactLaw of the implicit growth (:func:`contact_law`); None: explicit.
         growth_term: the coupled growth's term (filaments.growth), which then grows the ends in the solve.
     """
 

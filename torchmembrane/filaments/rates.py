@@ -48,30 +48,6 @@ def contact_force(distances: torch.Tensor, tethered: torch.Tensor, mu_push: floa
     return force
 
 
-def implicit_growth(force_of, distance: torch.Tensor, cosine: torch.Tensor, h: float, l: float, k_max: float,
-                    gamma: float, f_stall: float, kT: float, iterations: int = 60) -> torch.Tensor:
-    """Backward-Euler growth g (F,) of uncapped ends over h on a frozen membrane, nm.
-
-        g = h l k_p(F(d - g c), l c),   0 <= g <= h l k_max,
-
-    with c = n . f the end's direction along the normal, d its distance and F = ``force_of(d)`` (F,)
-    the membrane's force at the moved end.  Growing along n moves the end outward (d falls) and
-    raises the push, which lowers k_p, so g - h l k_p(...) rises with g: it is <= 0 at g = 0 and
-    >= 0 at h l k_max, and ``iterations`` bisection steps (vectorized, the same count for every
-    end) bracket its root to h l k_max 2^-iterations.  The upper end of the bracket is returned.
-    """
-    delta = l * cosine
-    high = torch.full_like(distance, h * l * k_max)
-    low = torch.zeros_like(distance)
-    for _ in range(iterations):
-        mid = 0.5 * (low + high)
-        rate = polymerization_rate(force_of(distance - mid * cosine), delta, k_max, gamma, f_stall, kT)
-        above = mid - h * l * rate >= 0  # (F,) the root lies below mid
-        high = torch.where(above, mid, high)
-        low = torch.where(above, low, mid)
-    return high
-
-
 def branching_rate(density: torch.Tensor, k_max: float, band_width: float, n_ref: float) -> torch.Tensor:
     """Branching rate of an untethered filament (paper section 5.2), s^-1.
 

@@ -34,8 +34,9 @@ import torch
 from .. import _checks
 from ..process import Event
 from .config import ActinConfig
-from .rates import (branch_directions, branching_rate, event_probability, implicit_growth, polymerization_rate,
-                    substeps_needed, tethered_density)
+from .growth import optimal_growth
+from .rates import (branch_directions, branching_rate, event_probability, polymerization_rate, substeps_needed,
+                    tethered_density)
 from .state import CAPPED, TETHERED, UNTETHERED, Filaments
 
 FEW = 8  # events list the ids of the filaments concerned up to this many
@@ -133,8 +134,8 @@ def _polymerize(fil: Filaments, contact: _Contact, h: float, config: ActinConfig
     """(a) Growth of the uncapped ends along f_i; returns the lengths (F,) grown, nm.
 
     Explicit (no ``force_law``): F_i += k_p(F_i) l h f_i at the step's frozen force.  Implicit
-    (``force_law(d, tethered)``, the membrane's force at distance d): the length solves
-    g = h l k_p(F(d - g n . f)) (rates.implicit_growth), the end's own force after the growth.
+    (``force_law``, a growth.ContactLaw): the length solves g = h l k_p(F(d - g n . f)), the end's own
+    force after the growth: growth.optimal_growth, whose stationarity is that equation.
     """
     l = config.monomer_length
     cosine = (contact.normal * fil.directions).sum(-1)  # (F,) n . f_i; delta_i = l (n . f_i)
@@ -143,9 +144,7 @@ def _polymerize(fil: Filaments, contact: _Contact, h: float, config: ActinConfig
                                   config.kT)
         length = k_p * (l * h)
     else:
-        tethered = fil.tethered
-        length = implicit_growth(lambda d: force_law(d, tethered), contact.distance, cosine, h, l, config.k_p_max,
-                                 config.gamma, config.f_stall, config.kT)
+        length, _ = optimal_growth(force_law, contact.distance, fil.tethered, cosine, h, config)
     length = torch.where(fil.uncapped, length, 0.0)  # (F,)
     grown = length[:, None] * fil.directions  # (F, 3)
     fil.ends += grown
@@ -243,8 +242,8 @@ def filament_step(filaments: Filaments, *, forces: torch.Tensor, normals: torch.
         x_max: period in x, nm.
         generator: the run's torch.Generator, on the filaments' device.
         band_width: L, nm (the branching rate's L and the default density window).
-        force_law: ``(d (F,), tethered (F,)) -> (F,)`` the membrane's force on an end at distance d,
-            pN; given, the growth is implicit in it (:func:`_polymerize`), else explicit.
+        force_law: the push and tether laws of an end (growth.ContactLaw); given, the growth is
+            implicit in the end's own force (:func:`_polymerize`), else explicit.
         polymerize: False skips (a): the growth is the membrane solve's (filaments.growth).
     Returns:
         the counts of the step and its events.

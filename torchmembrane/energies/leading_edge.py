@@ -70,10 +70,17 @@ class _Band(nn.Module):
         self.width = _checks.positive("width", width)
         self.kappa_bar = _checks.finite_real("kappa_bar", kappa_bar)
 
+    def support(self, params: torch.Tensor) -> torch.Tensor:
+        """(N,) bool: the parameter points s (N, 2) inside the band |s2 - c| <= L/2.
+
+        The term's density vanishes outside, so its Hessian blocks there are zero: the
+        Newton solver's exact Hessian differentiates it at these points only.
+        """
+        return (params[:, 1] - self.centre).abs() <= self.width / 2
+
     def band_weights(self, geometry: Geometry) -> torch.Tensor:
-        """(N,) the quadrature weights (nm^2) inside the band |s2 - c| <= L/2, zero outside."""
-        inside = (geometry.params[:, 1] - self.centre).abs() <= self.width / 2
-        return torch.where(inside, geometry.weights, torch.zeros_like(geometry.weights))
+        """(N,) the quadrature weights (nm^2) inside the band, zero outside."""
+        return torch.where(self.support(geometry.params), geometry.weights, torch.zeros_like(geometry.weights))
 
     def density(self, geometry: Geometry) -> torch.Tensor:
         raise NotImplementedError

@@ -33,7 +33,7 @@ from .. import distance as _distance
 from ..effects import Effect
 from ..energies import EnergyInputs, EnergySum
 from ..geometry.basis import PointBasis
-from ..geometry.surface import Geometry
+from ..geometry.surface import Geometry, geometry_from_derivatives
 from ..membrane import Membrane
 from ..obstacles import Obstacles
 from ..optim.closed_form import surface_blocks
@@ -298,14 +298,7 @@ class QuasistaticProblem(nn.Module):
                 blocks = surface_blocks(full[:, order], basis.param_weights[order],
                                         sum(t.bending_modulus for t in bending), slope, curvature)
             if traced or traced_densities:
-                inverse = torch.argsort(order)
-
-                def energy(d):  # d in element order
-                    geo = mem.geometry_from_periodic(d[:, inverse])
-                    inputs = EnergyInputs(geometry=geo, frozen_geometry=self.frozen_geometry)
-                    return sum(t(inputs) for t in traced) + sum(f(geo) for f in traced_densities)
-
-                blocks = blocks + block_hessians(energy, derivs[:, order])
+                blocks = blocks + self._traced_blocks(traced, traced_densities, derivs, order)
             reduced.append(point_hessian(blocks, phi, index, directions, group=basis.points_per_triangle))
         if self._contact and self.contact is not None and self.contact.params.shape[0]:
             cb = self.contact.basis
@@ -321,6 +314,43 @@ class QuasistaticProblem(nn.Module):
             if reduction is not None:
                 u = np.asarray(scipy.sparse.csc_matrix(reduction).T @ u)
         return HessianApproximation(mat.tocsc(), u, definite=False)
+
+    def _traced_blocks(self, traced: list, densities: list, derivs: torch.Tensor,
+                       order: torch.Tensor) -> torch.Tensor:
+        """Block Hessians (N, 18, 18) in element order of the local terms without a closed form, by autograd.
+
+        Where every such term names its ``support(params)`` (the points where its density can be
+        non-zero, as the leading-edge band does), the blocks are differentiated at the union of the
+        supports only and are zero elsewhere; otherwise at every point.  ``derivs`` (6, N, 3) is D in
+        point order, ``order`` (N,) the element order (optim.hessian.element_points).
+        """
+        mem, basis = self.membrane, self.membrane.basis
+        params, weights = basis.params[order], basis.param_weights[order]
+        everywhere = any(not hasattr(t, "support") for t in traced + densities)
+        if everywhere:
+            inverse = torch.argsort(order)
+
+            def energy(d):  # d (6, N, 3) in element order
+                geo = mem.geometry_from_periodic(d[:, inverse])
+                inputs = EnergyInputs(geometry=geo, frozen_geometry=self.frozen_geometry)
+                return sum(t(inputs) for t in traced) + sum(f(geo) for f in densities)
+
+            return block_hessians(energy, derivs[:, order])
+        inside = torch.zeros_like(params[:, 0], dtype=torch.bool)
+        for t in traced + densities:
+            inside = inside | t.support(params)
+        rows = torch.nonzero(inside).reshape(-1)
+        s = params[rows]
+
+        def energy_inside(d):  # d (6, K, 3) at the support's points
+            geo = geometry_from_derivatives(mem._with_affine(d, s[:, 0]), s, weights[rows])
+            inputs = EnergyInputs(geometry=geo, frozen_geometry=self.frozen_geometry)
+            return sum(t(inputs) for t in traced) + sum(f(geo) for f in densities)
+
+        blocks = derivs.new_zeros(params.shape[0], 18, 18)
+        if rows.numel():
+            blocks[rows] = block_hessians(energy_inside, derivs[:, order[rows]])
+        return blocks
 
     def preconditioner(self, shift: float = 1e-6, reduction=None):
         """``apply(v) ~ H^{-1} v``: :meth:`hessian` factorized (``reduction`` (3C, n) maps it to other unknowns)."""

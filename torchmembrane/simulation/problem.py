@@ -98,6 +98,7 @@ class QuasistaticProblem(nn.Module):
             raise ValueError("a term reads obstacle distances but no obstacles were given")
         self.points_per_cell = points_per_cell
         self.contact: ContactPoints | None = None
+        self._loaded: torch.Tensor | None = None  # (M,) the contacts that carried a force at the last freeze
         self.frozen_geometry: Geometry | None = None
         self.frozen_boundary = None
         self.counts = collections.Counter()  # evaluations of each term and of each input
@@ -149,8 +150,9 @@ class QuasistaticProblem(nn.Module):
     def freeze(self) -> float:
         """Freeze M* and the contact points at the current shape.
 
-        Returns the largest move (nm, in parameter space) of a contact point since the
-        last freeze (0 without obstacles, inf at the first freeze).  Every effect may first
+        Returns the largest move (nm, in parameter space) since the last freeze of a contact
+        point that carries a force at either freeze (:meth:`contact_loads`; 0 without
+        obstacles, inf at the first freeze).  Every effect may first
         update what it keeps per freeze (Effect.before_freeze: the coupled growth moves the obstacles).
         """
         with torch.no_grad():
@@ -164,13 +166,46 @@ class QuasistaticProblem(nn.Module):
         if new is None:
             return 0.0
         old, self.contact = self.contact, new
+        old_loaded, self._loaded = self._loaded, self.contact_loads()
         if old is None or old.params.shape != new.params.shape:
             return float("inf")
         if new.params.shape[0] == 0:
             return 0.0
-        ds = new.params - old.params
-        ds[:, 0] = torch.remainder(ds[:, 0] + self.membrane.grid.x_max / 2, self.membrane.grid.x_max) - self.membrane.grid.x_max / 2
-        return float(torch.linalg.vector_norm(ds, dim=-1).max())
+        moves = torch.linalg.vector_norm(self._param_step(new.params, old.params), dim=-1)
+        if old_loaded is not None and old_loaded.shape == self._loaded.shape:
+            moves = torch.where(old_loaded | self._loaded, moves, torch.zeros_like(moves))
+        return float(moves.max())
+
+    def _param_step(self, s: torch.Tensor, start: torch.Tensor) -> torch.Tensor:
+        """s - start (M, 2) in parameter space, s1 the short way round the periodic x."""
+        ds = s - start
+        x_max = self.membrane.grid.x_max
+        ds[:, 0] = torch.remainder(ds[:, 0] + x_max / 2, x_max) - x_max / 2
+        return ds
+
+    def contact_loads(self) -> torch.Tensor:
+        """(M,) bool: the frozen contacts that carry a force, dE/dd_i != 0 (all of them when unsure).
+
+        The energy depends on a contact point only through its distance d_i, so a contact that
+        carries no force at the last freeze nor at this one (an end far inside the cell, a tether
+        not stretched) cannot move the equilibrium: :meth:`freeze` leaves its move out of the
+        fixed point's test.  Decided by autograd on the contact-local terms (push, tether,
+        coupled growth); where another term reads the distances, every contact counts.
+        """
+        m = self.contact.params.shape[0]
+        others = [t for t in self.energy.terms.values()
+                  if "distances" in getattr(t, "requires", ()) and t not in self._contact]
+        if others or not self._contact or m == 0:
+            return torch.ones(m, dtype=torch.bool, device=self.contact.params.device)
+        with torch.no_grad():
+            geo = self.membrane.evaluate_points(self.contact.basis)
+            d = _distance.normal_plane_distance(geo.points, geo.normals, self.contact.images)
+        with torch.enable_grad():
+            d = d.detach().requires_grad_(True)
+            inputs = EnergyInputs(geometry=geo, distances=d, tethered=self.obstacles.tethered, obstacles=self.obstacles)
+            total = sum(t(inputs) for t in self._contact)
+            (grad,) = torch.autograd.grad(total, d, allow_unused=True) if total.requires_grad else (None,)
+        return torch.zeros(m, dtype=torch.bool, device=d.device) if grad is None else grad != 0
 
     def start_solve(self) -> None:
         """Let every effect reset what it keeps per solve (a friction's reference shape)."""

@@ -11,9 +11,9 @@ solve that ran out of iterations, otherwise it is mapped to the re-based unknown
 cheap sparse product and LU); the quasi-Newton memory starts afresh with it.  Every
 effect resets what it keeps per solve at its start (a friction's reference).  The
 solve stops when the largest gradient component is below ``grad_tol`` times the
-scene's force scale (the inner solve stops at half of it) and no contact point moved
-more than :func:`fixed_point_tolerance` (``fixed_point_tol`` nm, or ``fixed_point_rel`` of
-the grid spacing).
+scene's force scale (the inner solve stops at half of it) and no contact point that
+carries a force moved more than :func:`fixed_point_tolerance` (``fixed_point_tol`` nm, or
+``fixed_point_rel`` of the grid spacing; QuasistaticProblem.freeze).
 
 The optimizer is any closure-based torch optimizer over the unknowns' parameter:
 ``torch.optim.LBFGS`` works through the same calls (without a preconditioner).

@@ -1,0 +1,41 @@
+"""The fixed point's stopping test: a contact that carries no force does not hold the solve back."""
+from __future__ import annotations
+
+import torch
+
+from torchmembrane.membrane import Membrane
+from torchmembrane.obstacles import Obstacles
+from torchmembrane.simulation.problem import QuasistaticProblem
+
+
+def two_obstacles(tethered=(False, False)):
+    """A flat 100 x 100 nm sheet in z = 0 and two obstacles: one 0.5 nm beyond it (pushed), one 20 nm inside."""
+    mem = Membrane(6, 6, 100.0, 100.0)
+    with torch.no_grad():
+        geo = mem.evaluate(torch.tensor([[30.0, 40.0], [70.0, 60.0]], dtype=torch.float64))
+    points = torch.stack([geo.points[0] + 0.5 * geo.normals[0], geo.points[1] - 20.0 * geo.normals[1]])
+    obstacles = Obstacles(points, torch.tensor(tethered))
+    effects = {"bending": {"mu_bend": 82.0}, "push": {"mu_push": 1.0},
+               "tether": {"mu_tether": 1.0, "f_max": 2.0}}
+    return QuasistaticProblem.of(mem, effects, obstacles), points
+
+
+def test_only_the_contacts_that_carry_a_force_are_loaded():
+    problem, _ = two_obstacles()
+    problem.freeze()
+    assert problem.distances()[0] < 0 < problem.distances()[1]  # pushed, and free inside the cell
+    assert problem.contact_loads().tolist() == [True, False]
+    problem, _ = two_obstacles(tethered=(False, True))  # a tether 20 nm long pulls with f_max: capped, no force
+    problem.freeze()
+    assert problem.contact_loads().tolist() == [True, False]
+
+
+def test_a_forceless_contact_moving_leaves_the_fixed_point_test_and_a_loaded_one_does_not():
+    problem, points = two_obstacles()
+    assert problem.freeze() == float("inf")
+    shift = torch.tensor([3.0, 2.0, 0.0], dtype=points.dtype)
+    problem.obstacles.move_to(torch.stack([points[0], points[1] + shift]))  # the free one moves 3.6 nm
+    assert problem.freeze() == 0.0
+    problem.obstacles.move_to(torch.stack([points[0] + shift, points[1] + shift]))  # now the pushed one
+    moved = problem.freeze()
+    assert abs(moved - float(torch.linalg.vector_norm(shift[:2]))) < 1e-6  # a flat sheet: s moves with x, y

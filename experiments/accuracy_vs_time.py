@@ -24,6 +24,9 @@ case), its ``method`` and ``setting`` (one curve per setting and dtype), the res
   baseline (torchmembrane.baselines.cotangent, vertices fn(s) on the same parameter grid,
   mixed areas, extrapolated boundary rows) is timed on its Willmore energy + mesh-area
   penalty, forward + backward, in the same interleaved rounds.
+* ``lamellipodium`` (only when named): the section 5 scene's thickness and orientation
+  histogram at 60 s against resolution and dt, three seeds each
+  (experiments/lamellipodium_accuracy.py; run folders in ``OUT/lamellipodium``, resumed).
 * ``model_problem``: the section 4 scene over resolution, rule, dtype and solver
   tolerance against a fine reference run (experiments/model_problem_accuracy.py; its run
   folders go to ``OUT/model_problem`` and are reused, about 40 min on one thread when
@@ -74,6 +77,7 @@ import torchmembrane as tm  # noqa: E402
 from torchmembrane.baselines import cotangent  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # the sibling study modules, also when imported by path
+import lamellipodium_accuracy  # noqa: E402
 import model_problem_accuracy  # noqa: E402
 
 TARGETS = (1e-2, 1e-3, 1e-4)
@@ -219,11 +223,16 @@ def cotangent_variants(sizes) -> str:
 STUDIES: dict[str, Callable[[Config], list[dict]]] = {
     "bending": bending_study,
     "model_problem": lambda config: model_problem_accuracy.model_problem_study(config, config.out / "model_problem"),
+    # hours on 2 cores: only when named (--studies lamellipodium); its own table and figure go to OUT/lamellipodium
+    "lamellipodium": lambda config: lamellipodium_accuracy.study_rows(
+        lamellipodium_accuracy.lamellipodium_study(config.out / "lamellipodium", quick=config.quick)[1]),
 }
+DEFAULT_STUDIES = ("bending", "model_problem")
 #: what a study's time is, and the unit its tables print it in: study -> (label, unit, seconds per unit)
 TIME_LABELS = {
     "bending": ("energy + gradient time", "ms", 1e-3),
     model_problem_accuracy.STUDY: ("solver wall time of the whole run", "s", 1.0),
+    lamellipodium_accuracy.STUDY: ("solver wall time of a run, mean over the seeds", "s", 1.0),
 }
 
 
@@ -412,7 +421,8 @@ def main(argv=None):
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--repeat", type=int)
     parser.add_argument("--clock", choices=["wall", "cpu"], default="wall")
-    parser.add_argument("--studies", nargs="+", choices=sorted(STUDIES), default=list(STUDIES))
+    parser.add_argument("--studies", nargs="+", choices=sorted(STUDIES), default=list(DEFAULT_STUDIES),
+                        help="default: bending model_problem (lamellipodium only when named: hours)")
     parser.add_argument("--render-only", action="store_true",
                         help="measure nothing: redraw the figure and tables from OUT/results.csv")
     parser.add_argument("--docs", type=Path, metavar="PREFIX",

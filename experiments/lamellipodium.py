@@ -245,6 +245,29 @@ def write_tensorboard(out: Path, series: dict, states: list[dict]) -> None:
         writer.close()
 
 
+def simulate(scene: Scene, out: Path, *, resume: bool = False, overwrite: bool = False, progress: bool = True,
+             behind: float = 150.0) -> dict:
+    """Run the scene into ``out`` and write everything the module docstring lists; the summary.
+
+    A run stopped early (``summary["stopped"]``) is returned as it is, with nothing measured.
+    """
+    summary = run_scene(scene, out, resume=resume, overwrite=overwrite, progress=progress)
+    if summary.get("stopped"):
+        return summary
+    render(out)
+    states = filament_states(out)  # read once: every recorded step's filament buffers
+    series = measure(out, states, behind)
+    summary.update(series)
+    plot_series(out, series)
+    plot_orientations(out, series["orientation_hist"])
+    shots = snapshot_meshes(out, scene, series, states)
+    plot_fig8(out, shots)
+    save_meshes(out, shots)
+    write_tensorboard(out, series, states)
+    write_json_atomic(out / "summary.json", summary)
+    return summary
+
+
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, required=True)
@@ -271,22 +294,11 @@ def main(argv=None) -> dict:
     previous = torch.get_num_threads()
     torch.set_num_threads(args.threads)
     try:
-        summary = run_scene(scene, args.out, resume=args.resume, overwrite=args.overwrite,
-                            progress=not args.no_progress)
+        summary = simulate(scene, args.out, resume=args.resume, overwrite=args.overwrite,
+                           progress=not args.no_progress, behind=args.behind)
         if summary.get("stopped"):
             print(f"stopped at step {summary['step']}; rerun with --resume to continue", file=sys.stderr)
             return summary
-        render(args.out)
-        states = filament_states(args.out)  # read once: every recorded step's filament buffers
-        series = measure(args.out, states, args.behind)
-        summary.update(series)
-        plot_series(args.out, series)
-        plot_orientations(args.out, series["orientation_hist"])
-        shots = snapshot_meshes(args.out, scene, series, states)
-        plot_fig8(args.out, shots)
-        save_meshes(args.out, shots)
-        write_tensorboard(args.out, series, states)
-        write_json_atomic(args.out / "summary.json", summary)
     finally:
         torch.set_num_threads(previous)
     last = {k: (summary[k][-1] if isinstance(summary.get(k), list) and summary[k] else summary.get(k))

@@ -1,0 +1,274 @@
+"""The lamellipodium (paper section 5) in the accuracy-for-time study: thickness and orientation against h and dt.
+
+    python experiments/lamellipodium_accuracy.py --out DIR [--duration 60] [--seeds 0 1 2] [--jobs 1] [--quick]
+
+Two sweeps of the shipped scene (experiments/scenes/lamellipodium.toml), each over three
+settings and every seed:
+
+* ``resolution``: n1 x n2 = 9 x 17, 13 x 25 (the scene's), 17 x 33 at dt = 0.1 s;
+* ``time step``: dt = 0.2, 0.1 (the scene's), 0.05 s at 13 x 25.
+
+Each (setting, seed) runs into its own folder ``DIR/runs/<slug>_seed<k>``; a folder whose
+``summary.json`` exists is not run again and one with checkpoints resumes (bitwise), so an
+interrupted study continues where it stopped.  Measured at ``--duration`` (default 60 s,
+the recorded step nearest it):
+
+* ``thickness``: nm, the distance between the sheets 150 nm behind the front
+  (experiments/lamellipodium.py).  Per setting the mean and standard deviation over the
+  seeds; the error is |mean - mean_ref| / mean_ref, with the standard error of the
+  difference beside it: the runs are stochastic, and a difference below about twice that
+  is not resolved by the seeds;
+* ``orientation``: the histogram of the uncapped filaments' angles within 100 nm of the
+  front, pooled over the seeds; the error is the total-variation distance
+  (1/2) sum |p - p_ref| to the reference's.  Its noise floor is the mean distance between
+  two seeds' histograms of the reference setting.
+
+The reference of each sweep is its finest setting (17 x 33; dt = 0.05 s).  Times are the
+solver wall time of a run (``summary.json`` ``wall_time``), the mean over the seeds.
+Writes ``DIR/study.json`` (every run and every setting), ``DIR/table.md`` and
+``DIR/accuracy.png``.  ``--quick``: 7 x 13 and 9 x 17, dt 0.1 and 0.05, 0.3 s, seeds 0 and
+1 (for the tests).  In accuracy_vs_time.py this is the study ``lamellipodium``.
+"""
+from __future__ import annotations
+
+import argparse
+import concurrent.futures
+import copy
+import dataclasses
+import itertools
+import json
+import math
+import multiprocessing
+import sys
+import tomllib
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+SCENE = HERE / "scenes" / "lamellipodium.toml"
+STUDY = "lamellipodium"
+CASES = ("thickness", "orientation")
+
+
+@dataclasses.dataclass(frozen=True)
+class Setting:
+    """One point of a sweep: the grid and the time step."""
+
+    sweep: str
+    n1: int
+    n2: int
+    dt: float
+
+    @property
+    def slug(self) -> str:
+        return f"{self.n1}x{self.n2}_dt{self.dt:g}"
+
+    @property
+    def label(self) -> str:
+        return f"{self.n1} x {self.n2}, dt {self.dt:g} s"
+
+
+def settings(quick: bool) -> list[Setting]:
+    """The two sweeps, finest (the reference) last in each."""
+    if quick:
+        return [Setting("resolution", 7, 13, 0.1), Setting("resolution", 9, 17, 0.1),
+                Setting("time step", 7, 13, 0.1), Setting("time step", 7, 13, 0.05)]
+    return ([Setting("resolution", n1, n2, 0.1) for n1, n2 in ((9, 17), (13, 25), (17, 33))]
+            + [Setting("time step", 13, 25, dt) for dt in (0.2, 0.1, 0.05)])
+
+
+def scene_data(setting: Setting, seed: int, duration: float) -> dict:
+    """The shipped scene with the setting's grid and dt, the seed and the duration; no figures or TensorBoard."""
+    data = copy.deepcopy(tomllib.loads(SCENE.read_text()))
+    data["membrane"].update(n1=setting.n1, n2=setting.n2)
+    data["time"].update(dt=setting.dt, t_end=duration)
+    data["seed"] = seed
+    data["output"].update(figures=False, tensorboard=False, mesh_every=10**6)
+    return data
+
+
+def run_one(setting: Setting, seed: int, duration: float, folder: str) -> dict:
+    """Run (or resume, or read back) one setting and seed; its measures at ``duration``."""
+    import torch
+
+    from lamellipodium import filament_states, measure
+    from torchmembrane.io.checkpoint import list_checkpoints, write_json_atomic
+    from torchmembrane.simulation.runner import run_scene
+    from torchmembrane.simulation.scene import Scene
+
+    out = Path(folder)
+    done = out / "summary.json"
+    if not done.exists():
+        torch.set_num_threads(1)
+        scene = Scene.from_dict(scene_data(setting, seed, duration))
+        resume = out.exists() and bool(list_checkpoints(out / "checkpoints"))
+        summary = run_scene(scene, out, resume=resume, overwrite=not resume and out.exists(), progress=False)
+        if summary.get("stopped"):
+            raise RuntimeError(f"{out}: the run stopped at step {summary['step']}")
+        summary.update(measure(out, filament_states(out), 150.0))
+        write_json_atomic(done, summary)
+    summary = json.loads(done.read_text())
+    times = summary["time"]
+    at = min(range(len(times)), key=lambda i: abs(times[i] - duration))
+    hist = summary["orientation_hist"][max(summary["orientation_hist"], key=float)]  # the one at the end
+    return {"sweep": setting.sweep, "setting": setting.label, "slug": setting.slug, "seed": seed,
+            "time": times[at], "thickness": summary["thickness"][at], "wall_time": summary["wall_time"],
+            "steps": summary.get("steps"), "converged_steps": summary.get("converged_steps"),
+            "edges": hist["edges"], "counts": hist["counts"]}
+
+
+def total_variation(p: np.ndarray, q: np.ndarray) -> float:
+    """(1/2) sum |p/|p| - q/|q||, the total-variation distance of two histograms (counts, same edges)."""
+    p, q = np.asarray(p, float), np.asarray(q, float)
+    if p.sum() == 0 or q.sum() == 0:
+        return math.nan
+    return 0.5 * float(np.abs(p / p.sum() - q / q.sum()).sum())
+
+
+def summarize(runs: list[dict]) -> list[dict]:
+    """Per setting: thickness mean, sd, error and standard error against the sweep's reference; orientation TV."""
+    out = []
+    for sweep, group in itertools.groupby(runs, key=lambda r: r["sweep"]):
+        group = list(group)
+        labels = list(dict.fromkeys(r["setting"] for r in group))
+        by = {label: [r for r in group if r["setting"] == label] for label in labels}
+        ref = by[labels[-1]]
+        ref_t = np.array([r["thickness"] for r in ref])
+        ref_counts = np.sum([r["counts"] for r in ref], axis=0)
+        pairs = [total_variation(a["counts"], b["counts"]) for a, b in itertools.combinations(ref, 2)]
+        floor = float(np.nanmean(pairs)) if pairs else math.nan
+        for label in labels:
+            rows = by[label]
+            t = np.array([r["thickness"] for r in rows])
+            diff = float(t.mean() - ref_t.mean())
+            se = math.sqrt(t.var(ddof=1) / len(t) + ref_t.var(ddof=1) / len(ref_t)) if min(len(t), len(ref_t)) > 1 \
+                else math.nan
+            counts = np.sum([r["counts"] for r in rows], axis=0)
+            out.append({"sweep": sweep, "setting": label, "reference": label == labels[-1], "seeds": len(rows),
+                        "thickness_mean": float(t.mean()), "thickness_sd": float(t.std(ddof=1)) if len(t) > 1 else 0.0,
+                        "thickness_diff": diff, "thickness_se": se,
+                        "thickness_error": abs(diff) / float(ref_t.mean()),
+                        "orientation_tv": total_variation(counts, ref_counts), "orientation_floor": floor,
+                        "wall_time": float(np.mean([r["wall_time"] for r in rows])),
+                        "unconverged": int(sum((r["steps"] or 0) - (r["converged_steps"] or 0) for r in rows)),
+                        "steps": int(sum(r["steps"] or 0 for r in rows))})
+    return out
+
+
+def recommend(rows: list[dict]) -> list[str]:
+    """Per sweep: the cheapest setting whose thickness is within two standard errors of the reference's and
+    whose orientation histogram is within the reference's own seed-to-seed spread."""
+    lines = []
+    for sweep, group in itertools.groupby(rows, key=lambda r: r["sweep"]):
+        fits = [r for r in group if r["reference"] or (abs(r["thickness_diff"]) <= 2 * r["thickness_se"]
+                                                      and r["orientation_tv"] <= r["orientation_floor"])]
+        best = min(fits, key=lambda r: r["wall_time"])
+        lines.append(f"- **{sweep}**: {best['setting']} ({best['wall_time']:.0f} s a run): "
+                     + ("the reference itself; every coarser setting is resolved apart from it."
+                        if best["reference"] else
+                        f"thickness {best['thickness_diff']:+.1f} nm from the reference (standard error "
+                        f"{best['thickness_se']:.1f} nm), orientation distance {best['orientation_tv']:.3f} against "
+                        f"the seeds' own {best['orientation_floor']:.3f}."))
+    return lines
+
+
+def table(rows: list[dict], duration: float) -> str:
+    head = (f"| sweep | setting | seeds | thickness at {duration:g} s (nm) | difference to the reference (nm) | "
+            "relative error | orientation distance (seeds' own) | wall time a run (s) | unconverged steps |\n"
+            "|---|---|---|---|---|---|---|---|---|")
+    body = [f"| {r['sweep']} | {r['setting']}{' (reference)' if r['reference'] else ''} | {r['seeds']} | "
+            f"{r['thickness_mean']:.1f} +- {r['thickness_sd']:.1f} | {r['thickness_diff']:+.1f} +- "
+            f"{r['thickness_se']:.1f} | {r['thickness_error']:.3f} | {r['orientation_tv']:.3f} "
+            f"({r['orientation_floor']:.3f}) | {r['wall_time']:.0f} | {r['unconverged']} of {r['steps']} |"
+            for r in rows]
+    return "\n".join([head, *body])
+
+
+def plot(rows: list[dict], path: Path) -> None:
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(11, 4.2), constrained_layout=True)
+    axes = fig.subplots(1, 2)
+    for sweep, marker in (("resolution", "o"), ("time step", "s")):
+        group = [r for r in rows if r["sweep"] == sweep and not r["reference"]]
+        if not group:
+            continue
+        x = [r["wall_time"] for r in group]
+        axes[0].errorbar(x, [abs(r["thickness_diff"]) for r in group], yerr=[2 * r["thickness_se"] for r in group],
+                         marker=marker, capsize=3, label=sweep)
+        axes[1].plot(x, [r["orientation_tv"] for r in group], marker=marker, label=sweep)
+        axes[1].axhline(group[0]["orientation_floor"], ls=":", color=axes[1].lines[-1].get_color(),
+                        label=f"{sweep}: seeds' own spread")
+        for r, xi in zip(group, x):
+            axes[0].annotate(r["setting"], (xi, abs(r["thickness_diff"])), fontsize=7, xytext=(3, 3),
+                             textcoords="offset points")
+    axes[0].set(xlabel="wall time of a run (s)", ylabel="|thickness - reference| (nm), bars: 2 standard errors",
+                title="thickness against the sweep's finest setting")
+    axes[1].set(xlabel="wall time of a run (s)", ylabel="total-variation distance",
+                title="orientation histogram against the finest setting")
+    for ax in axes:
+        ax.legend(fontsize=8)
+        ax.grid(alpha=0.3)
+    fig.savefig(path, dpi=110)
+
+
+def lamellipodium_study(out: Path, duration: float = 60.0, seeds=(0, 1, 2), jobs: int = 1,
+                        quick: bool = False) -> tuple[list[dict], list[dict]]:
+    """Run (or read back) every setting and seed; (runs, per-setting rows), also written to ``out``."""
+    if quick:
+        duration, seeds = min(duration, 0.3), tuple(seeds)[:2]
+    grid = settings(quick)
+    # the scene's own setting is in both sweeps: one run per (grid, dt, seed), read back into both
+    tasks = {(s.slug, k): (s, k, duration, str(out / "runs" / f"{s.slug}_seed{k}")) for s in grid for k in seeds}
+    context = multiprocessing.get_context("spawn")
+    with concurrent.futures.ProcessPoolExecutor(max_workers=jobs, mp_context=context,
+                                                initializer=_worker_path) as pool:
+        done = dict(zip(tasks, pool.map(run_one, *zip(*tasks.values()))))
+    runs = [{**done[(s.slug, k)], "sweep": s.sweep} for s in grid for k in seeds]
+    rows = summarize(runs)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "study.json").write_text(json.dumps({"duration": duration, "seeds": list(seeds), "runs": runs,
+                                                "settings": rows}, indent=1))
+    text = table(rows, duration) + "\n\nRecommendation:\n" + "\n".join(recommend(rows)) + "\n"
+    (out / "table.md").write_text(text)
+    plot(rows, out / "accuracy.png")
+    return runs, rows
+
+
+def study_rows(rows: list[dict]) -> list[dict]:
+    """The per-setting rows in accuracy_vs_time.py's format (study, case, method, setting, n, seconds, error)."""
+    out = []
+    for r in rows:
+        n = int(r["setting"].split(" x ")[0])
+        for case, error in (("thickness", r["thickness_error"]), ("orientation", r["orientation_tv"])):
+            out.append({"study": STUDY, "case": case, "method": r["sweep"], "setting": r["setting"],
+                        "dtype": "float64", "n": n, "seconds": r["wall_time"], "error": error})
+    return out
+
+
+def _worker_path() -> None:
+    sys.path.insert(0, str(HERE))  # the sibling script lamellipodium.py
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--duration", type=float, default=60.0)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--jobs", type=int, default=1, help="runs at a time, one thread each")
+    parser.add_argument("--quick", action="store_true")
+    args = parser.parse_args(argv)
+    if not (math.isfinite(args.duration) and args.duration > 0):
+        parser.error(f"--duration must be a positive number of seconds, got {args.duration}")
+    if args.jobs < 1:
+        parser.error(f"--jobs must be >= 1, got {args.jobs}")
+    if len(set(args.seeds)) < 2:
+        parser.error("--seeds needs at least two different seeds (the spread between them is the noise)")
+    _, rows = lamellipodium_study(args.out, args.duration, tuple(args.seeds), args.jobs, args.quick)
+    print((args.out / "table.md").read_text())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,83 @@
+"""The lamellipodium's accuracy study (experiments/lamellipodium_accuracy.py): its statistics, and a quick study."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "experiments"))
+
+import lamellipodium_accuracy as study  # noqa: E402
+
+
+def test_total_variation_is_half_the_l1_distance_of_the_normalized_histograms():
+    assert study.total_variation([1, 1, 2], [2, 2, 4]) == 0.0  # the same shape, other totals
+    assert study.total_variation([1, 0], [0, 3]) == 1.0  # disjoint
+    p, q = np.array([3.0, 1.0, 0.0]), np.array([1.0, 1.0, 2.0])
+    assert study.total_variation(p, q) == pytest.approx(0.5 * (0.5 + 0.0 + 0.5))
+    assert np.isnan(study.total_variation([0, 0], [1, 2]))
+
+
+def fake_run(sweep, setting, seed, thickness, counts, wall=10.0):
+    return {"sweep": sweep, "setting": setting, "seed": seed, "thickness": thickness, "counts": counts,
+            "wall_time": wall, "steps": 10, "converged_steps": 9}
+
+
+def test_a_setting_is_compared_with_its_sweeps_finest_by_mean_standard_error_and_pooled_histogram():
+    runs = [fake_run("resolution", "coarse", k, t, c, 5.0) for k, (t, c) in
+            enumerate([(170.0, [4, 0]), (174.0, [2, 2])])]
+    runs += [fake_run("resolution", "fine", k, t, c, 50.0) for k, (t, c) in
+             enumerate([(160.0, [1, 3]), (162.0, [3, 1])])]
+    coarse, fine = study.summarize(runs)
+    assert fine["reference"] and not coarse["reference"]
+    assert coarse["thickness_mean"] == 172.0 and coarse["thickness_diff"] == pytest.approx(11.0)
+    # standard error of a difference of two means of two: sqrt(s1^2 / 2 + s2^2 / 2), s1^2 = 8, s2^2 = 2
+    assert coarse["thickness_se"] == pytest.approx(np.sqrt(8 / 2 + 2 / 2))
+    assert coarse["thickness_error"] == pytest.approx(11.0 / 161.0)
+    assert coarse["orientation_tv"] == pytest.approx(study.total_variation([6, 2], [4, 4]))
+    assert fine["orientation_floor"] == pytest.approx(study.total_variation([1, 3], [3, 1]))
+    assert coarse["unconverged"] == 2 and coarse["steps"] == 20
+    # 11 nm apart against a standard error of 2.2 nm: resolved, so the reference is the recommendation
+    assert "the reference itself" in study.recommend([coarse, fine])[0]
+    near = dict(coarse, thickness_diff=1.0, orientation_tv=0.1)
+    assert "coarse" in study.recommend([near, fine])[0]
+
+
+def test_each_sweep_has_three_settings_with_the_scenes_own_in_both():
+    grid = study.settings(quick=False)
+    for sweep in ("resolution", "time step"):
+        assert len([s for s in grid if s.sweep == sweep]) == 3
+    assert sum(s.slug == "13x25_dt0.1" for s in grid) == 2
+    data = study.scene_data(grid[0], 2, 60.0)
+    assert (data["membrane"]["n1"], data["membrane"]["n2"], data["time"]["dt"], data["seed"]) == (9, 17, 0.1, 2)
+    assert data["time"]["t_end"] == 60.0
+
+
+@pytest.mark.slow
+def test_the_quick_study_runs_every_setting_and_writes_its_table_and_figure(tmp_path):
+    out = tmp_path / "study"
+    proc = subprocess.run([sys.executable, str(ROOT / "experiments" / "lamellipodium_accuracy.py"), "--out", str(out),
+                           "--quick", "--jobs", "2"], capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    data = json.loads((out / "study.json").read_text())
+    assert len(data["runs"]) == 8 and len(data["settings"]) == 4
+    assert len({r["slug"] for r in data["runs"]}) == 3  # 7 x 13 at dt 0.1 is run once for both sweeps
+    assert all(np.isfinite(r["thickness"]) and sum(r["counts"]) > 0 for r in data["runs"])
+    assert "Recommendation" in (out / "table.md").read_text()
+    from PIL import Image
+
+    assert Image.open(out / "accuracy.png").size[0] > 500
+
+
+def test_the_rows_for_accuracy_vs_time_carry_the_grid_the_time_and_both_errors():
+    setting = {"sweep": "time step", "setting": "13 x 25, dt 0.05 s", "wall_time": 900.0, "thickness_error": 0.02,
+               "orientation_tv": 0.1}
+    rows = study.study_rows([setting])
+    assert [(r["case"], r["n"], r["seconds"], r["error"]) for r in rows] == [
+        ("thickness", 13, 900.0, 0.02), ("orientation", 13, 900.0, 0.1)]
+    assert {r["study"] for r in rows} == {study.STUDY} and {r["method"] for r in rows} == {"time step"}

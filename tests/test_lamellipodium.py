@@ -453,3 +453,15 @@ def test_a_killed_and_resumed_lamellipodium_repeats_the_uninterrupted_run_bitwis
     scene = tmp_path / "lam.toml"
     scene.write_text(to_toml(data))
     kill_and_resume(scene, tmp_path / "A", tmp_path / "B", done_codes=(0, 3))
+
+
+@pytest.mark.parametrize("axis", [None, (1.0, 0.0, 0.0)])
+def test_the_modes_border_from_the_hessian_blocks_equals_the_whole_energys_hessian_vector_product(relaxed_problem,
+                                                                                                   axis):
+    problem = relaxed_problem
+    coords = TranslatingNormalCoordinates(problem.membrane, (0.0, 1.0, 0.0), rotation_axis=axis)
+    border_ref, corner_ref = coords.translation_column(problem)  # autograd through the whole energy
+    border, corner = problem.exact_hessian(coords.directions(), coords.reduction(), modes=coords._fields).modes
+    assert float(border_ref.abs().max()) > 1.0  # the contacts and the rear resist a translation
+    assert torch.allclose(border, border_ref, rtol=0, atol=1e-9 * float(border_ref.abs().max()))
+    assert torch.allclose(corner, corner_ref, rtol=1e-9, atol=1e-9 * float(corner_ref.abs().max()))

@@ -136,6 +136,39 @@ def point_hessian(blocks: torch.Tensor, phi: torch.Tensor, index: torch.Tensor, 
     return assemble(element_index(index, group), mats, m, directions.shape[0] * m, keep=group > 1)
 
 
+def mode_coupling(blocks: torch.Tensor, phi: torch.Tensor, index: torch.Tensor, directions: torch.Tensor,
+                  modes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The coupling of rigid modes to the per-point unknowns through per-point density Hessians.
+
+    A mode moves the control points by a field M_k (X -> X + tau M_k), so the point's numbers by
+    dD_i = Phi_i M_k (the spline with the field as coefficients; a translation t gives
+    dD_i = (t, 0, 0, 0, 0, 0)).  With h_ik = H_i dD_ik the Hessian's border and corner are
+
+        B[(j, a), k] = sum_i (Psi_i^T h_ik)_(j, a),     K_kl = sum_i dD_ik . h_il,
+
+    the same as V^T H_X M and M^T H_X M of the densities (one Hessian-vector product per mode),
+    from the blocks already built.
+
+    Args:
+        blocks: (N, 18, 18); phi (6, N, 12), index (N, 12): the points' basis.
+        directions: (C, m, 3) the per-point unknowns' directions.
+        modes: (K, C, 3) the mode fields at the control points.
+
+    Returns:
+        (B (C m, K), K (K, K)).
+    """
+    k, n = modes.shape[0], blocks.shape[0]
+    m = directions.shape[1]
+    moved = torch.einsum("dis,kisc->kidc", phi, modes[:, index]).reshape(k, n, 18)  # dD_ik
+    h = torch.einsum("nab,knb->kna", blocks, moved)  # (K, N, 18)
+    corner = torch.einsum("kna,lna->kl", moved, h)
+    q = torch.einsum("dis,kidc->kisc", phi, h.reshape(k, n, 6, 3))  # sum_d phi_d h_d, (K, N, 12, 3)
+    per_point = torch.einsum("isac,kisc->kisa", directions[index], q)  # Psi_i^T h_ik, (K, N, 12, m)
+    dof = (index[..., None] * m + torch.arange(m, device=index.device)).reshape(-1)
+    border = h.new_zeros(k, directions.shape[0] * m).index_add_(1, dof, per_point.reshape(k, -1))
+    return border.T, corner
+
+
 def element_index(index: torch.Tensor, group: int) -> torch.Tensor:
     """index[::group], kept with ``index`` (so that assemble finds its pattern again)."""
     if group == 1:
@@ -172,4 +205,4 @@ def reduce_matrix(matrix: scipy.sparse.spmatrix, reduction: scipy.sparse.spmatri
 
 
 __all__ = ["assemble", "block_hessians", "element_index", "element_points", "identity_element_matrices",
-           "point_hessian", "reduce_matrix", "reduced_blocks"]
+           "mode_coupling", "point_hessian", "reduce_matrix", "reduced_blocks"]

@@ -118,6 +118,9 @@ class HessianApproximation:
     matrix: scipy.sparse.csc_matrix
     low_rank: np.ndarray | None = None
     definite: bool = True  # False: P may be indefinite (exact blocks); factorize shifts it until it is not
+    #: with rigid modes (QuasistaticProblem.exact_hessian(modes=...)): the border V^T H M (n, K) and the
+    #: corner M^T H M (K, K), torch tensors
+    modes: tuple | None = None
 
     def factorize(self, reference: torch.Tensor, shift: float = 1e-6,
                   reduction: scipy.sparse.spmatrix | None = None) -> Callable[[torch.Tensor], torch.Tensor]:

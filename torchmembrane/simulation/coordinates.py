@@ -140,9 +140,11 @@ class TranslatingNormalCoordinates(NormalCoordinates):
     that freedom, and theta lets the rear plane turn with d(t) (eq. 9).  The gradient of a mode
     field M (C, 3) is dE/du_M = sum_j M_j . dE/dX_j.  The Newton step solves the bordered system
     [[A, B], [B^T, K]] by the Schur complement, with A the exact Hessian in w
-    (QuasistaticProblem.exact_hessian) and the border (B, K) = (V^T H_X M, M^T H_X M) from one
-    Hessian-vector product of the whole energy per mode (:meth:`newton_inverse`).  The modes are
-    linear in u, so this Hessian in u is exact.
+    (QuasistaticProblem.exact_hessian) and the border (B, K) = (V^T H_X M, M^T H_X M) from the
+    same Hessian's blocks and shares (``exact_hessian(modes=...)``, :meth:`newton_inverse`; one
+    Hessian-vector product of the whole energy per mode gives the same, :meth:`translation_column`,
+    at a sixth of the cost of a lamellipodium outer iteration).  The modes are linear in u, so this
+    Hessian in u is exact.
 
     Args:
         membrane: the membrane whose control points it drives.
@@ -214,7 +216,11 @@ class TranslatingNormalCoordinates(NormalCoordinates):
         return out
 
     def translation_column(self, problem) -> tuple[torch.Tensor, torch.Tensor]:
-        """(B, K): V^T H_X M (C, modes) and M^T H_X M (modes, modes), one Hessian-vector product per mode."""
+        """(B, K): V^T H_X M (C, modes) and M^T H_X M (modes, modes), one Hessian-vector product per mode.
+
+        The whole energy's, by autograd; :meth:`newton_inverse` takes them from the exact Hessian's
+        blocks instead (QuasistaticProblem.exact_hessian(modes=...)), which this checks in the tests.
+        """
         x = self.membrane.control_points
         self.apply()
         total, _ = problem()
@@ -236,8 +242,10 @@ class TranslatingNormalCoordinates(NormalCoordinates):
         added, then more until it is positive definite, so that a rigid mode nothing resists (no
         contact) stays a bounded step.
         """
-        solve_w = problem.exact_hessian(self.directions(), self.reduction()).factorize(self.w, shift=shift)
-        border, k_block = self.translation_column(problem)
+        approx = problem.exact_hessian(self.directions(), self.reduction(), modes=self._fields)
+        solve_w = approx.factorize(self.w, shift=shift)
+        border, k_block = approx.modes  # from the Hessian's own blocks (the same as translation_column)
+        k_block = 0.5 * (k_block + k_block.T)
         a_inv_b = torch.stack([solve_w(border[:, k]) for k in range(self.modes)], 1)  # A^-1 B, (C, modes)
         scale = float(solve_w.matrix.diagonal().mean())
         schur = k_block - border.T @ a_inv_b

@@ -37,7 +37,7 @@ from ..geometry.surface import Geometry, geometry_from_derivatives
 from ..membrane import Membrane
 from ..obstacles import Obstacles
 from ..optim.closed_form import surface_blocks
-from ..optim.hessian import block_hessians, element_points, point_hessian, reduce_matrix
+from ..optim.hessian import block_hessians, element_points, mode_coupling, point_hessian, reduce_matrix
 from ..optim.preconditioner import HessianApproximation, local_hessian
 
 
@@ -288,7 +288,8 @@ class QuasistaticProblem(nn.Module):
         inputs = EnergyInputs(geometry=geo, distances=d, tethered=self.obstacles.tethered, obstacles=self.obstacles)
         return torch.stack([t(inputs) for t in self._contact]).sum()
 
-    def exact_hessian(self, directions: torch.Tensor, reduction=None) -> HessianApproximation:
+    def exact_hessian(self, directions: torch.Tensor, reduction=None, modes: torch.Tensor | None = None
+                      ) -> HessianApproximation:
         """The Hessian of the energy in the unknowns, with the frozen state held (optim.hessian).
 
         Exact for the local effects' terms and the contact-local ones (their block Hessians
@@ -299,12 +300,20 @@ class QuasistaticProblem(nn.Module):
         Args:
             directions: (C, m, 3) the unknowns' directions (coordinates.directions()).
             reduction: V (3C, C m), the same map as a sparse matrix, for the shares given in X.
+            modes: (K, C, 3) fields of rigid modes at the control points (coordinates.fields()):
+                their border V^T H M and corner M^T H M go to ``.modes`` (optim.hessian.mode_coupling
+                for the point blocks, products for the shares in X), in place of one Hessian-vector
+                product of the whole energy per mode.  The terms the Hessian leaves out (the edge
+                symmetry, intrinsic) are invariant under rigid motions and add nothing.
         """
         self.counts["hessian"] += 1
         mem, basis = self.membrane, self.membrane.basis
         n = directions.shape[0] * directions.shape[1]
+        if modes is not None:
+            modes = modes.detach().reshape(modes.shape[0], -1, 3)  # (K, C, 3)
         matrices, low_rank, densities = [], [], []  # matrices in X (3C, 3C)
         reduced = []  # matrices in the unknowns (n, n)
+        couplings = []  # (border (n, K), corner (K, K)) of the point blocks, with modes
         for effect in self.effects:
             share = effect.exact_hessian(self)
             if share is not None:
@@ -335,20 +344,42 @@ class QuasistaticProblem(nn.Module):
             if traced or traced_densities:
                 blocks = blocks + self._traced_blocks(traced, traced_densities, derivs, order)
             reduced.append(point_hessian(blocks, phi, index, directions, group=basis.points_per_triangle))
+            if modes is not None:
+                couplings.append(mode_coupling(blocks, phi, index, directions, modes))
         if self._contact and self.contact is not None and self.contact.params.shape[0]:
             cb = self.contact.basis
             with torch.no_grad():
                 derivs = basis.evaluate(mem.periodic_part(), cb)
-            reduced.append(point_hessian(block_hessians(self.contact_energy, derivs), cb.phi, cb.index, directions))
+            blocks = block_hessians(self.contact_energy, derivs)
+            reduced.append(point_hessian(blocks, cb.phi, cb.index, directions))
+            if modes is not None:
+                couplings.append(mode_coupling(blocks, cb.phi, cb.index, directions, modes))
         mat = scipy.sparse.csc_matrix((n, n))
         for m in reduced + [reduce_matrix(m, reduction) for m in matrices]:
             mat = mat + m
         u = None
         if low_rank:
             u = np.stack([v.detach().cpu().double().numpy() for v in low_rank], axis=1)
-            if reduction is not None:
-                u = np.asarray(scipy.sparse.csc_matrix(reduction).T @ u)
-        return HessianApproximation(mat.tocsc(), u, definite=False)
+        coupling = None
+        if modes is not None:
+            coupling = self._shares_coupling(matrices, u, reduction, modes, n)
+            for border, corner in couplings:
+                coupling = (coupling[0] + border, coupling[1] + corner)
+        if u is not None and reduction is not None:
+            u = np.asarray(scipy.sparse.csc_matrix(reduction).T @ u)
+        return HessianApproximation(mat.tocsc(), u, definite=False, modes=coupling)
+
+    @staticmethod
+    def _shares_coupling(matrices: list, u: np.ndarray | None, reduction, modes: torch.Tensor,
+                         n: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """The border (n, K) and corner (K, K) of the shares in X: matrices S (3C, 3C) and U U^T (U (3C, r))."""
+        fields = modes.reshape(modes.shape[0], -1).T.detach().cpu().double().numpy()  # M (3C, K)
+        products = sum((m @ fields for m in matrices), np.zeros_like(fields))  # S M
+        if u is not None:
+            products = products + u @ (u.T @ fields)
+        border = products if reduction is None else np.asarray(scipy.sparse.csc_matrix(reduction).T @ products)
+        like = dict(dtype=modes.dtype, device=modes.device)
+        return (torch.as_tensor(border, **like).reshape(n, -1), torch.as_tensor(fields.T @ products, **like))
 
     def _traced_blocks(self, traced: list, densities: list, derivs: torch.Tensor,
                        order: torch.Tensor) -> torch.Tensor:

@@ -1,6 +1,7 @@
 """The lamellipodium (paper section 5) in the accuracy-for-time study: thickness and orientation against h and dt.
 
-    python experiments/lamellipodium_accuracy.py --out DIR [--duration 60] [--seeds 0 1 2] [--jobs 1] [--quick]
+    python experiments/lamellipodium_accuracy.py --out DIR [--duration 60] [--seeds 0 1 2] [--jobs 1]
+                                                 [--report-only] [--quick]
 
 Two sweeps of the shipped scene (experiments/scenes/lamellipodium.toml), each over three
 settings and every seed:
@@ -26,8 +27,9 @@ the recorded step nearest it):
 The reference of each sweep is its finest setting (17 x 33; dt = 0.05 s).  Times are the
 solver wall time of a run (``summary.json`` ``wall_time``), the mean over the seeds.
 Writes ``DIR/study.json`` (every run and every setting), ``DIR/table.md`` and
-``DIR/accuracy.png``.  ``--quick``: 7 x 13 and 9 x 17, dt 0.1 and 0.05, 0.3 s, seeds 0 and
-1 (for the tests).  In accuracy_vs_time.py this is the study ``lamellipodium``.
+``DIR/accuracy.png``.  ``--report-only`` runs nothing and reports the runs finished so far.
+``--quick``: 7 x 13 and 9 x 17, dt 0.1 and 0.05, 0.3 s, seeds 0 and 1 (for the tests).
+In accuracy_vs_time.py this is the study ``lamellipodium``.
 """
 from __future__ import annotations
 
@@ -214,18 +216,32 @@ def plot(rows: list[dict], path: Path) -> None:
 
 
 def lamellipodium_study(out: Path, duration: float = 60.0, seeds=(0, 1, 2), jobs: int = 1,
-                        quick: bool = False) -> tuple[list[dict], list[dict]]:
-    """Run (or read back) every setting and seed; (runs, per-setting rows), also written to ``out``."""
+                        quick: bool = False, report_only: bool = False) -> tuple[list[dict], list[dict]]:
+    """Run (or read back) every setting and seed; (runs, per-setting rows), also written to ``out``.
+
+    ``report_only``: run nothing, and report the runs that are finished (a setting with fewer than
+    two of its seeds done, or a sweep without its reference, is left out of the table).
+    """
     if quick:
         duration, seeds = min(duration, 0.3), tuple(seeds)[:2]
     grid = settings(quick)
     # the scene's own setting is in both sweeps: one run per (grid, dt, seed), read back into both
     tasks = {(s.slug, k): (s, k, duration, str(out / "runs" / f"{s.slug}_seed{k}")) for s in grid for k in seeds}
-    context = multiprocessing.get_context("spawn")
-    with concurrent.futures.ProcessPoolExecutor(max_workers=jobs, mp_context=context,
-                                                initializer=_worker_path) as pool:
-        done = dict(zip(tasks, pool.map(run_one, *zip(*tasks.values()))))
-    runs = [{**done[(s.slug, k)], "sweep": s.sweep} for s in grid for k in seeds]
+    if report_only:
+        _worker_path()
+        done = {key: run_one(*task) for key, task in tasks.items() if (Path(task[3]) / "summary.json").exists()}
+    else:
+        context = multiprocessing.get_context("spawn")
+        with concurrent.futures.ProcessPoolExecutor(max_workers=jobs, mp_context=context,
+                                                    initializer=_worker_path) as pool:
+            done = dict(zip(tasks, pool.map(run_one, *zip(*tasks.values()))))
+    runs = [{**done[(s.slug, k)], "sweep": s.sweep} for s in grid for k in seeds if (s.slug, k) in done]
+    seeds_done = {s.label: sum((s.slug, k) in done for k in seeds) for s in grid}
+    runs = [r for r in runs if seeds_done[r["setting"]] >= 2]
+    references = {s.sweep: s.label for s in grid}  # the last of each sweep
+    runs = [r for r in runs if any(q["setting"] == references[r["sweep"]] and q["sweep"] == r["sweep"] for q in runs)]
+    if not runs:
+        raise RuntimeError(f"{out}: no sweep has its reference and a setting with two seeds finished yet")
     rows = summarize(runs)
     out.mkdir(parents=True, exist_ok=True)
     (out / "study.json").write_text(json.dumps({"duration": duration, "seeds": list(seeds), "runs": runs,
@@ -258,6 +274,8 @@ def main(argv=None) -> int:
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--jobs", type=int, default=1, help="runs at a time, one thread each")
     parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--report-only", action="store_true",
+                        help="run nothing: the table and figure of the runs finished so far")
     args = parser.parse_args(argv)
     if not (math.isfinite(args.duration) and args.duration > 0):
         parser.error(f"--duration must be a positive number of seconds, got {args.duration}")
@@ -265,7 +283,8 @@ def main(argv=None) -> int:
         parser.error(f"--jobs must be >= 1, got {args.jobs}")
     if len(set(args.seeds)) < 2:
         parser.error("--seeds needs at least two different seeds (the spread between them is the noise)")
-    _, rows = lamellipodium_study(args.out, args.duration, tuple(args.seeds), args.jobs, args.quick)
+    _, rows = lamellipodium_study(args.out, args.duration, tuple(args.seeds), args.jobs, args.quick,
+                                  args.report_only)
     print((args.out / "table.md").read_text())
     return 0
 

@@ -81,3 +81,23 @@ def test_the_rows_for_accuracy_vs_time_carry_the_grid_the_time_and_both_errors()
     assert [(r["case"], r["n"], r["seconds"], r["error"]) for r in rows] == [
         ("thickness", 13, 900.0, 0.02), ("orientation", 13, 900.0, 0.1)]
     assert {r["study"] for r in rows} == {study.STUDY} and {r["method"] for r in rows} == {"time step"}
+
+
+def test_report_only_tables_the_finished_runs_of_the_sweeps_whose_reference_is_done(tmp_path):
+    def finished(slug, seed, thickness):
+        folder = tmp_path / "runs" / f"{slug}_seed{seed}"
+        folder.mkdir(parents=True)
+        hist = {"edges": [-90.0, 0.0, 90.0], "counts": [seed + 1, 2], "time": 60.0}
+        (folder / "summary.json").write_text(json.dumps({
+            "time": [0.0, 59.9, 60.05], "thickness": [180.0, thickness, thickness + 1.0], "wall_time": 100.0 + seed,
+            "steps": 600, "converged_steps": 590, "orientation_hist": {"30": hist, "60": hist}}))
+
+    for seed, t in enumerate((170.0, 172.0)):
+        finished("13x25_dt0.1", seed, t)
+        finished("17x33_dt0.1", seed, t - 5.0)
+    finished("9x17_dt0.1", 0, 150.0)  # one seed only: left out
+    runs, rows = study.lamellipodium_study(tmp_path, report_only=True)
+    assert [(r["sweep"], r["setting"]) for r in rows] == [("resolution", "13 x 25, dt 0.1 s"),
+                                                         ("resolution", "17 x 33, dt 0.1 s")]
+    assert rows[0]["thickness_diff"] == pytest.approx(5.0) and runs[0]["time"] == 60.05
+    assert (tmp_path / "accuracy.png").exists() and "13 x 25" in (tmp_path / "table.md").read_text()

@@ -128,16 +128,21 @@ def total_variation(p: np.ndarray, q: np.ndarray) -> float:
     return 0.5 * float(np.abs(p / p.sum() - q / q.sum()).sum())
 
 
-def summarize(runs: list[dict]) -> list[dict]:
-    """Per setting: thickness mean, sd, error and standard error against the sweep's reference; orientation TV."""
+def summarize(runs: list[dict], references: dict[str, str] | None = None) -> list[dict]:
+    """Per setting: thickness mean, sd, error and standard error against the sweep's reference; orientation TV.
+
+    ``references`` (sweep -> setting label): default the last setting of each sweep in ``runs``.  A sweep
+    whose reference has no runs (yet) gets NaN for every comparison.
+    """
     out = []
     for sweep, group in itertools.groupby(runs, key=lambda r: r["sweep"]):
         group = list(group)
         labels = list(dict.fromkeys(r["setting"] for r in group))
         by = {label: [r for r in group if r["setting"] == label] for label in labels}
-        ref = by[labels[-1]]
-        ref_t = np.array([r["thickness"] for r in ref])
-        ref_counts = np.sum([r["counts"] for r in ref], axis=0)
+        reference = labels[-1] if references is None else references[sweep]
+        ref = by.get(reference, [])
+        ref_t = np.array([r["thickness"] for r in ref]) if ref else np.full(1, math.nan)
+        ref_counts = np.sum([r["counts"] for r in ref], axis=0) if ref else None
         pairs = [total_variation(a["counts"], b["counts"]) for a, b in itertools.combinations(ref, 2)]
         floor = float(np.nanmean(pairs)) if pairs else math.nan
         for label in labels:
@@ -147,11 +152,12 @@ def summarize(runs: list[dict]) -> list[dict]:
             se = math.sqrt(t.var(ddof=1) / len(t) + ref_t.var(ddof=1) / len(ref_t)) if min(len(t), len(ref_t)) > 1 \
                 else math.nan
             counts = np.sum([r["counts"] for r in rows], axis=0)
-            out.append({"sweep": sweep, "setting": label, "reference": label == labels[-1], "seeds": len(rows),
+            tv = total_variation(counts, ref_counts) if ref else math.nan
+            out.append({"sweep": sweep, "setting": label, "reference": label == reference, "seeds": len(rows),
                         "thickness_mean": float(t.mean()), "thickness_sd": float(t.std(ddof=1)) if len(t) > 1 else 0.0,
                         "thickness_diff": diff, "thickness_se": se,
                         "thickness_error": abs(diff) / float(ref_t.mean()),
-                        "orientation_tv": total_variation(counts, ref_counts), "orientation_floor": floor,
+                        "orientation_tv": tv, "orientation_floor": floor,
                         "wall_time": float(np.mean([r["wall_time"] for r in rows])),
                         "unconverged": int(sum((r["steps"] or 0) - (r["converged_steps"] or 0) for r in rows)),
                         "steps": int(sum(r["steps"] or 0 for r in rows))})
@@ -163,6 +169,10 @@ def recommend(rows: list[dict]) -> list[str]:
     whose orientation histogram is within the reference's own seed-to-seed spread."""
     lines = []
     for sweep, group in itertools.groupby(rows, key=lambda r: r["sweep"]):
+        group = list(group)
+        if not any(r["reference"] for r in group):
+            lines.append(f"- **{sweep}**: none yet; the reference has not finished.")
+            continue
         fits = [r for r in group if r["reference"] or (abs(r["thickness_diff"]) <= 2 * r["thickness_se"]
                                                       and r["orientation_tv"] <= r["orientation_floor"])]
         best = min(fits, key=lambda r: r["wall_time"])
@@ -220,7 +230,7 @@ def lamellipodium_study(out: Path, duration: float = 60.0, seeds=(0, 1, 2), jobs
     """Run (or read back) every setting and seed; (runs, per-setting rows), also written to ``out``.
 
     ``report_only``: run nothing, and report the runs that are finished (a setting with fewer than
-    two of its seeds done, or a sweep without its reference, is left out of the table).
+    two of its seeds done is left out; a sweep without its reference has no comparisons).
     """
     if quick:
         duration, seeds = min(duration, 0.3), tuple(seeds)[:2]
@@ -238,11 +248,9 @@ def lamellipodium_study(out: Path, duration: float = 60.0, seeds=(0, 1, 2), jobs
     runs = [{**done[(s.slug, k)], "sweep": s.sweep} for s in grid for k in seeds if (s.slug, k) in done]
     seeds_done = {s.label: sum((s.slug, k) in done for k in seeds) for s in grid}
     runs = [r for r in runs if seeds_done[r["setting"]] >= 2]
-    references = {s.sweep: s.label for s in grid}  # the last of each sweep
-    runs = [r for r in runs if any(q["setting"] == references[r["sweep"]] and q["sweep"] == r["sweep"] for q in runs)]
     if not runs:
-        raise RuntimeError(f"{out}: no sweep has its reference and a setting with two seeds finished yet")
-    rows = summarize(runs)
+        raise RuntimeError(f"{out}: no setting has two seeds finished yet")
+    rows = summarize(runs, references={s.sweep: s.label for s in grid})  # the last of each sweep
     out.mkdir(parents=True, exist_ok=True)
     (out / "study.json").write_text(json.dumps({"duration": duration, "seeds": list(seeds), "runs": runs,
                                                 "settings": rows}, indent=1))

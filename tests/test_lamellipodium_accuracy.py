@@ -98,6 +98,11 @@ def test_report_only_tables_the_finished_runs_of_the_sweeps_whose_reference_is_d
     finished("9x17_dt0.1", 0, 150.0)  # one seed only: left out
     runs, rows = study.lamellipodium_study(tmp_path, report_only=True)
     assert [(r["sweep"], r["setting"]) for r in rows] == [("resolution", "13 x 25, dt 0.1 s"),
-                                                         ("resolution", "17 x 33, dt 0.1 s")]
+                                                         ("resolution", "17 x 33, dt 0.1 s"),
+                                                         ("time step", "13 x 25, dt 0.1 s")]
     assert rows[0]["thickness_diff"] == pytest.approx(5.0) and runs[0]["time"] == 60.05
+    # the time-step sweep's reference (dt 0.05 s) has not run: the measures, but no comparison
+    assert rows[2]["thickness_mean"] == pytest.approx(172.0) and np.isnan(rows[2]["thickness_diff"])
+    assert not rows[2]["reference"] and np.isnan(rows[2]["orientation_tv"])
+    assert "the reference has not finished" in (tmp_path / "table.md").read_text()
     assert (tmp_path / "accuracy.png").exists() and "13 x 25" in (tmp_path / "table.md").read_text()

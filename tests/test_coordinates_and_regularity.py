@@ -1,4 +1,4 @@
-"""Normal-displacement unknowns, the mesh-regularity energy and the tangential re-parametrization."""
+"""Normal-displacement unknowns, the mesh and conformal regularity energies and the tangential re-parametrization."""
 from __future__ import annotations
 
 import math
@@ -8,7 +8,8 @@ import pytest
 import torch
 
 from torchmembrane.energies import AreaGlobal, Bending, EnergyInputs
-from torchmembrane.energies.regularization import MeshRegularity, area_shear_density, symmetric_dirichlet_density
+from torchmembrane.energies.regularization import (ConformalRegularity, MeshRegularity, area_shear_density,
+                                                  conformal_distortion_density, symmetric_dirichlet_density)
 from torchmembrane.geometry.surface import geometry_from_derivatives
 from torchmembrane.membrane import Membrane
 from torchmembrane.optim.preconditioner import local_hessian
@@ -154,6 +155,50 @@ def test_mesh_regularity_gradcheck():
     m = small_membrane()
     with torch.no_grad():
         term = MeshRegularity(0.01, Membrane(9, 9, L, L, q=2)())
+    assert gradcheck_energy(m, lambda mem: term(mem()))
+
+
+# ---------------------------------------------------------------------- conformal regularity
+def test_conformal_distortion_density_by_hand():
+    """g0^-1 g = diag(l1, l2): (l1 + l2)/sqrt(l1 l2) - 2; zero for every g = c g0 (a change of area alone)."""
+    g0 = torch.tensor([[[2.0, 0.5], [0.5, 1.0]]], dtype=torch.float64)
+    for c in (0.3, 1.0, 4.0):
+        assert float(conformal_distortion_density(c * g0, g0)) == pytest.approx(0.0, abs=1e-13)
+    eye = torch.eye(2, dtype=torch.float64)[None]
+    for l1, l2 in ((4.0, 1.0), (9.0, 0.25), (1.1, 0.9)):
+        g = torch.tensor([[[l1, 0.0], [0.0, l2]]], dtype=torch.float64)
+        expected = (l1 + l2) / math.sqrt(l1 * l2) - 2
+        assert float(conformal_distortion_density(g, eye)) == pytest.approx(expected, rel=1e-12)
+        # the shear term of the re-parametrizer's area density, with the area term switched off
+        assert float(area_shear_density(g, eye, 0.5 * math.log(l1 * l2), 1.0)) == pytest.approx(expected, rel=1e-12)
+    thin = torch.tensor([[[1.0, 0.0], [0.0, 1e-12]]], dtype=torch.float64)  # collapsing: grows without bound
+    assert float(conformal_distortion_density(thin, eye)) > 1e5
+
+
+def test_conformal_regularity_of_a_sheet_stretched_in_y():
+    """r = (s1, c s2, 0): l = (1, c^2), E = mu/2 (c + 1/c - 2) L1 L2, a quarter of the mesh regularity's
+    mu/2 (c^2 + 1/c^2 - 2) L1 L2 to second order in c - 1."""
+    ref = Membrane(9, 9, L, L, q=2)
+    with torch.no_grad():
+        term = ConformalRegularity(0.01, ref())
+        mesh = MeshRegularity(0.01, ref())
+        assert float(term(ref())) == pytest.approx(0.0, abs=1e-9)
+        for c in (0.6, 1.01, 2.0):
+            x = ref.control_points.detach().clone()
+            x[..., 1] *= c  # linear precision: the surface is exactly (s1, c s2, 0)
+            stretched = Membrane(9, 9, L, L, q=2, control_points=x)()
+            assert float(term(stretched)) == pytest.approx(0.5 * 0.01 * (c + 1 / c - 2) * L * L, rel=1e-10)
+        assert float(term(stretched)) < float(mesh(stretched))
+        x = ref.control_points.detach().clone()
+        x[..., 1] *= 1.01
+        small = Membrane(9, 9, L, L, q=2, control_points=x)()
+        assert float(term(small)) / float(mesh(small)) == pytest.approx(0.25, rel=0.02)
+
+
+def test_conformal_regularity_gradcheck():
+    m = small_membrane()
+    with torch.no_grad():
+        term = ConformalRegularity(0.01, Membrane(9, 9, L, L, q=2)())
     assert gradcheck_energy(m, lambda mem: term(mem()))
 
 

@@ -201,12 +201,16 @@ def test_the_elastic_push_predictor_costs_less_bending_than_the_local_one():
     assert bending[True] < 0.5 * bending[False]
 
 
-def test_the_exact_hessian_in_free_control_points_covers_the_autograd_local_terms():
-    """The minimal scene in xyz unknowns: friction and mesh terms by autograd blocks, edges, volume, push."""
+@pytest.mark.parametrize("regularity", ["mesh", "conformal"])
+def test_the_exact_hessian_in_free_control_points_covers_the_autograd_local_terms(regularity):
+    """The minimal scene in xyz unknowns: friction and mesh (or conformal) terms by autograd blocks, edges,
+    volume, push."""
     from torchmembrane.simulation.coordinates import ControlPointCoordinates
 
     data = tomllib.loads((ROOT / "experiments" / "scenes" / "minimal.toml").read_text())
     data["membrane"].update(n1=7, n2=7, q=2)
+    if regularity == "conformal":
+        data["effects"]["conformal"] = {"mu_conformal": 10 * data["effects"].pop("mesh")["mu_mesh"]}
     run = tm.build(tm.Scene.from_dict(data))
     sim = tm.Simulation(run, t_end=0.1)
     sim.step()
@@ -221,7 +225,7 @@ def test_the_exact_hessian_in_free_control_points_covers_the_autograd_local_term
         return functional_call(problem, {"membrane.control_points": flat.reshape(x0.shape)}, ())[0]
 
     reference = torch.autograd.functional.hessian(energy, x0.reshape(-1), vectorize=True)
-    assert {"tangential", "mesh", "edges", "volume", "push"} <= {e.name for e in problem.effects}
+    assert {"tangential", regularity, "edges", "volume", "push"} <= {e.name for e in problem.effects}
     assert torch.allclose(mine, reference, rtol=0, atol=1e-9 * float(reference.abs().max()))
 
 

@@ -2,12 +2,12 @@
 
 Built in, in the order their terms are built and summed: bending, area, tension,
 area_local, push, tether, pull, volume, rear, edges, tangential (the term "friction"),
-mesh, leading_edge (the lamellipodium's IRSp53 band).  Register another with
+mesh, conformal, leading_edge (the lamellipodium's IRSp53 band).  Register another with
 :func:`register_effect` (a subclass of :class:`Effect` with a ``Config`` model).
 """
 # the import order is the registry order (terms are built and summed in it): keep it
 from . import bending, area, tension, area_local, push, tether  # noqa: F401, I001 (they register)
-from . import pull, volume, rear, edges, tangential, mesh, leading_edge  # noqa: F401, I001
+from . import pull, volume, rear, edges, tangential, mesh, conformal, leading_edge  # noqa: F401, I001
 from ..config import SceneError
 from .base import EFFECTS, BuildContext, Effect, HessianShare, effect_class, register_effect
 

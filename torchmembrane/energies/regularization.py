@@ -130,3 +130,52 @@ class MeshRegularity(nn.Module):
 
     def extra_repr(self) -> str:
         return f"mu_mesh={self.mu_mesh}"
+
+
+def conformal_distortion_density(g: torch.Tensor, g0: torch.Tensor) -> torch.Tensor:
+    """tr(g0^-1 g) / J - 2 (N,) >= 0 with J = sqrt(det g / det g0); zero iff g = c g0 for some c > 0.
+
+    With l1, l2 the eigenvalues of g0^-1 g this is (l1 + l2)/sqrt(l1 l2) - 2, the conformal
+    distortion of the map from the reference parametrization (the shear term of
+    :func:`area_shear_density`): it penalizes shear and anisotropic stretch, but not a change of
+    area alone, and grows without bound as det g -> 0 at a fixed trace.
+    """
+    log_j = 0.5 * (torch.logdet(g) - torch.logdet(g0))
+    trace = torch.linalg.solve(g0, g).diagonal(dim1=-2, dim2=-1).sum(-1)
+    return trace * torch.exp(-log_j) - 2.0
+
+
+class ConformalRegularity(nn.Module):
+    """E_conf = mu/2 int [tr(g0^-1 g) / J - 2] d sigma_0: the parametrization kept near a conformal map of g0.
+
+    A gauge fixing like :class:`MeshRegularity` (elastic, towards the initial metric g0, so its
+    equilibrium is a stationary point of the energy in the control points), but blind to a change
+    of area: a shape that draws area from the tension's reservoir (a tent, a tube) stretches its
+    parametrization without paying for the stretch, as long as the stretch is isotropic, and the
+    term pays only for the shear the shape cannot avoid.  Its force on the shape is therefore
+    much smaller than the mesh regularity's at the same weight (docs/model.md, "Differentiating
+    through the equilibrium").  Units: mu in pN/nm.
+
+    Args:
+        mu_conformal: weight in pN/nm.
+        reference: the Geometry whose metric is g0 (usually the initial shape).
+    """
+
+    requires = frozenset()
+
+    def __init__(self, mu_conformal: float, reference: Geometry):
+        super().__init__()
+        self.mu_conformal = _checks.positive("mu_conformal", mu_conformal)
+        self.register_buffer("ref_metric", reference.metric.detach().clone())
+        self.register_buffer("ref_weights", reference.weights.detach().clone())
+
+    def forward(self, inputs: Geometry | EnergyInputs) -> torch.Tensor:
+        geometry = geometry_of(inputs)
+        if self.ref_metric.shape[0] != geometry.points.shape[0]:
+            raise ValueError(f"ConformalRegularity has a reference of {self.ref_metric.shape[0]} points but the "
+                             f"geometry has {geometry.points.shape[0]}")
+        density = conformal_distortion_density(geometry.metric, self.ref_metric)
+        return 0.5 * self.mu_conformal * integrate(density, self.ref_weights)
+
+    def extra_repr(self) -> str:
+        return f"mu_conformal={self.mu_conformal}"

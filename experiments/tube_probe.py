@@ -22,7 +22,11 @@ axis of the surface samples within 5 nm of each depth).  ``--frame`` instead hol
 two free edges where they start ([effects.edges], a frame), drops the anchors and takes
 free xyz control points with a mesh regularity of 1e-4 pN/nm as the gauge (no
 re-parametrization; its solves stall at z = 118 nm, docs/hard-cases.md).  tests/test_hard_cases.py
-runs the default as the tube case.  ``--out`` writes ``tube.png`` (force against height,
+runs the default as the tube case.  ``tube_scene(..., unknowns="control_points")`` (no flag; the
+scene of experiments/inverse_tube.py) keeps the anchors and takes free xyz control points whose
+equilibrium is a stationary point of the energy: both edges held where they start ([effects.edges],
+100 pN/nm^2) and the conformal regularity ([effects.conformal], MU_CONFORMAL = 0.1 pN/nm) hold the
+tangential modes, with no re-parametrization.  ``--out`` writes ``tube.png`` (force against height,
 radius against depth, a section of the final shape), ``tube.ply`` (the final mesh) and ``tube.json``
 (the step lines and the radius profile) there.
 """
@@ -46,11 +50,21 @@ F0 = 2 * math.pi * math.sqrt(2 * KAPPA * SIGMA)
 
 
 DEPTHS = (20, 40, 60, 80, 100, 140, 180, 220, 260, 300)  # nm below the tip for the radius profile
+# pN/nm, the conformal regularity of the control-point scene: on the inverse tube (n = 9) 0.05 left the
+# contact fixed point unstable at z = 40 nm, 0.1 solved everywhere from 0.7 to 1.6 kappa and 0.5 to 1.3
+# sigma, and moved the force at 40 nm by about 2 % from its limit of zero weight (docs/model.md)
+MU_CONFORMAL = 0.1
+UNKNOWNS = ("normal", "control_points")
 
 
 def tube_scene(n: int, speed: float, z_end: float, frame: bool = False, target: str = "area",
-               fidelity: float = 1e3) -> Scene:
-    """The probe's scene; ``frame``: edges held, no anchors, xyz unknowns with mesh regularity."""
+               fidelity: float = 1e3, unknowns: str = "normal") -> Scene:
+    """The probe's scene; ``frame``: edges held, no anchors, xyz unknowns with mesh regularity;
+    ``unknowns = "control_points"``: the anchors kept, xyz unknowns, edges held and the conformal regularity."""
+    if unknowns not in UNKNOWNS:
+        raise ValueError(f"unknowns must be one of {UNKNOWNS}, got {unknowns!r}")
+    if frame and unknowns != "normal":
+        raise ValueError("frame takes its own unknowns (xyz with a mesh regularity); leave unknowns at 'normal'")
     angles = np.arange(24) * 2 * math.pi / 24
     anchors = [{"position": [L / 2 + 3 * R0 * math.cos(a), L / 2 + 3 * R0 * math.sin(a), 0.0], "tethered": True}
                for a in angles]
@@ -69,6 +83,8 @@ def tube_scene(n: int, speed: float, z_end: float, frame: bool = False, target: 
         data["obstacles"] = [pusher]
         data["effects"].pop("tether")
         data["effects"].update(edges={"mu_edge": 100.0}, mesh={"mu_mesh": 1e-4})
+    elif unknowns == "control_points":
+        data["effects"].update(edges={"mu_edge": 100.0}, conformal={"mu_conformal": MU_CONFORMAL})
     else:
         data["solver"].update(coordinates="normal", reparametrize=True, reparametrize_target=target,
                               reparametrize_iter=50, reparametrize_fidelity=fidelity)

@@ -1,6 +1,7 @@
 """The implicit gradient of an equilibrium (torchmembrane.implicit) against central finite differences of
-full solves, for every parameter kind, on the minimal scene and a small tube; its refusals (an indefinite
-Hessian, a contact at a tether's cap) and the gradient of a trajectory."""
+full solves, for every parameter kind, on the minimal scene and a small tube (normal unknowns in a held
+chart, and free control points against the ordinary solver); its refusals (an indefinite Hessian, a
+contact at a tether's cap) and the gradient of a trajectory."""
 from __future__ import annotations
 
 import sys
@@ -11,7 +12,9 @@ import torch
 
 import torchmembrane as tm
 from torchmembrane.implicit import Equilibrium, EquilibriumError, directional_difference, trajectory
+from torchmembrane.implicit.adjoint import hessian_extremes
 from torchmembrane.implicit.finite_difference import relative_error
+from torchmembrane.simulation.coordinates import ControlPointCoordinates
 from torchmembrane.testing import pushed_minimal_data
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -129,6 +132,83 @@ def test_the_tube_gradient_matches_finite_differences_in_the_held_chart(tube):
             continue
         assert abs(fd) > 1e-8, name
         assert relative_error(implicit, fd) <= TOL, (name, implicit, fd)
+
+
+TUBE_NAMES = ["bending.mu_bend", "tension.sigma", "tether.mu_tether", "tether.f_max", "push.mu_push", "obstacles.points"]
+
+
+def tube_values(run) -> list:
+    return [f64(82.0), f64(0.02), f64(0.5), f64(50.0), f64(1e3), run.obstacles.points.clone()]
+
+
+def raised_tube(z: float, **options):
+    """The tube scene at n = 9 with the obstacle moved to height z (nm)."""
+    run = tm.build(tube_scene(9, 10.0, 20.0, **options))
+    points = run.obstacles.points.clone()
+    points[0, 2] = z
+    run.obstacles.move_to(points)
+    return run
+
+
+@pytest.fixture(scope="module")
+def tube_xyz():
+    """The tube with free control points (edges held, the conformal regularity), solved from flat at z = 20 nm."""
+    run = raised_tube(20.0, unknowns="control_points")
+    eq = Equilibrium(run.problem, tight(run, grad_tol=5e-9), TUBE_NAMES)  # the ordinary solver, no chart held
+    values = tube_values(run)
+    x0 = run.membrane.control_points.detach().clone()
+    c = loading(x0.shape, 1, z_only=True)
+    theta = [v.clone().requires_grad_(True) for v in values]
+    x = eq(theta, x0)
+    grads = torch.autograd.grad((c * x).sum(), theta, allow_unused=True)  # accepted: no EquilibriumError
+    return run, eq, values, grads, c, x0, x.detach().clone()
+
+
+def test_the_tube_gradient_in_control_points_matches_finite_differences_of_ordinary_solves(tube_xyz):
+    """Central differences of full ordinary solves (re-based, nothing held), warm-started at X*: the equilibrium
+    is a stationary point of E in X, so they measure the implicit gradient itself."""
+    run, eq, values, grads, c, x0, x_star = tube_xyz
+    assert eq.stats.smallest_eigenvalue > 1e-8 * eq.stats.largest_eigenvalue  # the tangential modes are held
+    assert float(run.problem.obstacle_forces()["push"][0]) > 1.0
+    errors = check_against_differences(eq, eq, values, grads, c, x_star)
+    for name, (implicit, fd) in errors.items():
+        if name == "tether.f_max":  # every anchor engaged below its cap: the equilibrium does not read F_max
+            assert implicit == 0.0 and abs(fd) < 1e-9
+            continue
+        assert abs(fd) > 1e-8, name
+        assert relative_error(implicit, fd) <= TOL, (name, implicit, fd)
+
+
+def test_the_control_point_equilibrium_does_not_depend_on_the_path(tube_xyz):
+    """Solved from flat straight to z = 20 nm, or from the equilibrium at z = 10 nm: the same X* (the normal
+    unknowns' re-based solver lands on a path-dependent point, docs/implicit.md)."""
+    run, eq, values, grads, c, x0, x_star = tube_xyz
+    below = [v.clone() for v in values]
+    below[-1][0, 2] = 10.0
+    with torch.no_grad():
+        x_ten = eq(below, x0)
+        assert float((x_ten - x_star).abs().max()) > 1.0  # a different shape at 10 nm
+        x_path = eq(values, x_ten)
+    assert float((x_path - x_star).abs().max()) < 1e-6
+
+
+def test_the_conformal_regularity_holds_the_tangential_modes_of_the_flat_tube():
+    """At the flat start the in-plane moves of free control points keep the area of the framed sheet: without the
+    conformal regularity the Hessian in the control points is singular there, with it positive definite."""
+    extremes = {}
+    for conformal in (True, False):
+        data = tube_scene(9, 10.0, 20.0, unknowns="control_points").to_dict()
+        if not conformal:
+            del data["effects"]["conformal"]
+        run = tm.build(tm.Scene.from_dict(data))
+        problem = run.problem
+        problem.freeze()
+        coords = ControlPointCoordinates(problem.membrane)
+        extremes[conformal] = hessian_extremes(problem.exact_hessian(coords.directions(), coords.reduction()))
+    small, large = extremes[True]
+    assert small > 1e-8 * large
+    small, large = extremes[False]
+    assert abs(small) < 1e-10 * large
 
 
 def test_an_indefinite_hessian_is_refused_naming_its_smallest_eigenvalue():

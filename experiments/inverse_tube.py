@@ -1,13 +1,16 @@
 """Recover the bending modulus and the tension from a measured tube, with implicit gradients.
 
     python experiments/inverse_tube.py --out DIR [--n 9] [--heights 10 20 30 40] [--noise 0]
-                                       [--max-iter 20] [--seed 0]
+                                       [--max-iter 20] [--seed 0] [--unknowns control_points]
 
-The "measurement": the tube scene (experiments/tube_probe.py: a 500 x 500 nm sheet under tension,
-24 tethered anchors, an obstacle pushed up from the centre) solved at a hidden kappa = 82 pN nm and
-sigma = 0.02 pN/nm, the obstacle raised to each of ``--heights`` in turn, gives
+The "measurement": the tube scene with free xyz control points (experiments/tube_probe.py,
+``tube_scene(..., unknowns="control_points")``: a 500 x 500 nm sheet under tension, 24 tethered
+anchors, both edges held, the conformal regularity; an obstacle pushed up from the centre), run by
+the ordinary time loop (torchmembrane.simulation.simulate: the relaxation, then one step of 1 s per
+height, the obstacle's prescribed motion raising it to each of ``--heights`` in turn; Newton solves
+to 5e-9 of the force scale) at a hidden kappa = 82 pN nm and sigma = 0.02 pN/nm, gives
 
-* the force-height curve F(z_k): the push of the obstacle on the membrane at each height, pN;
+* the force-height curve F(z_k): the obstacle's force on the membrane in the record of each step, pN;
 * the radius profile R_j at the last height: the mean distance from the axis of the membrane at the
   levels z_j = f_j z_K (f_j = 0.3 .. 0.8), each a surface integral with a Gaussian window of 3 nm,
       R_j = int rho K(z - z_j) dA / int K(z - z_j) dA,
@@ -18,20 +21,26 @@ The fit starts 30 % off (kappa 1.3 kappa_true, sigma 0.7 sigma_true) and minimiz
     L = sum_k (F_k - F_k^m)^2 / (1 pN)^2 + sum_j (R_j - R_j^m)^2 / (1 nm)^2
 
 over u = 5 (ln kappa, ln sigma) with torch.optim.LBFGS (strong Wolfe), every evaluation a full
-trajectory of solves whose gradient comes from torchmembrane.implicit (one adjoint solve per step).
+trajectory of solves of the same scene with the same solver and settings (torchmembrane.implicit.
+Equilibrium, each step from the last, the obstacles where the step's record puts them) whose
+gradient comes from the implicit function theorem (one adjoint solve per step).  With control-point
+unknowns the equilibrium is a stationary point of the energy in X, one point whatever the path
+(docs/implicit.md, "What is held"), so the fit's solves land where the time loop's did:
+``loss_at_truth``, the fit's loss at the hidden values against the noiseless measurement, says by
+how much they differ.  At the default n = 9 (62 nm cells) the obstacle pulls a tent, not yet a tube
+of radius R0.
 
-Solves.  Newton's method with the exact Hessian in the normal coordinates of the tube scene.  The
-implicit gradient is the derivative in the chart of each solution (torchmembrane.implicit.chart; the
-re-based solver lands on a path-dependent point, docs/implicit.md), so every step is solved in a chart
-held at a reference: the scene's own trajectory (re-based solves, each step from the last) at the
-starting guess.  The measurement is solved in the same charts at the hidden values, so the loss the fit
-minimizes is one smooth function, zero at the hidden values, whose gradient the implicit pass gives
-exactly.  At the default n = 9 (62 nm cells) the obstacle pulls a tent, not yet a tube of radius R0.
+``--unknowns normal`` is the former mode: the tube probe's normal displacements (no
+re-parametrization), whose re-based solver lands on a path-dependent point, so every step of the
+fit and of the measurement is solved in a chart held at a reference (the scene's own trajectory at
+the starting guess, torchmembrane.implicit.chart), and the measurement is not one the time loop makes.
 
 Writes DIR/summary.json (kappa_true, sigma_true, kappa_fit, sigma_fit in pN nm and pN/nm; fd_rel_error,
 the largest relative difference between the implicit gradient and central differences of full
 trajectories at the start; gradient_cost, one gradient's wall time over one forward trajectory's;
-wall_time in s; the loss history, the measured and fitted curves) and DIR/inverse_tube.png.
+loss_at_truth; rel_std_per_nm, the relative standard errors of kappa and sigma that 1 nm of noise on the
+radii gives the fit, from the implicit Jacobian at the fit; wall_time in s; the loss history, the
+measured and fitted curves) and DIR/inverse_tube.png.
 """
 from __future__ import annotations
 
@@ -46,67 +55,99 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from tube_probe import KAPPA, L, SIGMA, tube_scene  # noqa: E402
+from tube_probe import KAPPA, L, SIGMA, UNKNOWNS, tube_scene  # noqa: E402
 
 from torchmembrane.implicit import Equilibrium, directional_difference  # noqa: E402
 from torchmembrane.implicit.finite_difference import relative_error  # noqa: E402
 from torchmembrane.implicit.residual import evaluate_with  # noqa: E402
 from torchmembrane.simulation.build import build  # noqa: E402
+from torchmembrane.simulation.loop import simulate  # noqa: E402
+from torchmembrane.simulation.scene import Scene  # noqa: E402
 
 LEVELS = (0.3, 0.4, 0.5, 0.6, 0.7, 0.8)  # radius levels, fractions of the last height
 WINDOW = 3.0  # nm, the Gaussian window of a level
 SCALE = 5.0  # the unknowns are u = SCALE ln theta: LBFGS's first step, of unit length in u, moves ln theta by 0.2
 START_OFF = (1.3, 0.7)  # the fit starts at kappa 1.3 kappa_true, sigma 0.7 sigma_true
+# Newton's method with the exact Hessian, to the round-off floor: the finite differences need it
+SOLVER = dict(method="newton", newton_shift=1e-12, grad_tol=5e-9, fixed_point_tol=1e-8, max_outer=300,
+              reparametrize=False)
+
+
+def scene_of(n: int, heights, unknowns: str) -> Scene:
+    """The tube scene whose obstacle rises from z = -2 nm to heights[k] at t = k + 1 s, steps of 1 s, tight solves."""
+    data = tube_scene(n, 10.0, float(heights[-1]), unknowns=unknowns).to_dict()
+    z = [data["obstacles"][0]["position"][2]] + [float(h) for h in heights]
+    data["obstacles"][0]["motion"] = {"kind": "piecewise_velocity", "times": [float(k) for k in range(len(heights))],
+                                      "velocities": [[0.0, 0.0, b - a] for a, b in zip(z, z[1:])]}
+    data["time"] = {"dt": 1.0, "t_end": float(len(heights)), "refine_events": False}
+    data["solver"].update(SOLVER)
+    return Scene.from_dict(data)
+
+
+def measure(scene: Scene) -> tuple[torch.Tensor, list, torch.Tensor]:
+    """The ordinary time loop on ``scene`` (at its own kappa and sigma): (forces (K,) pN from the records of the
+    steps after the relaxation, the obstacle positions of each step [(M, 3)], the final control points)."""
+    run = build(scene)
+    records = list(simulate(run))[1:]  # the first record is the relaxation at t = 0
+    for rec in records:
+        if not rec.converged or rec.events:
+            raise RuntimeError(f"the measurement's step {rec.step} did not converge or had events: {rec.reason}")
+    forces = torch.tensor([rec.obstacle_forces[0] for rec in records], dtype=torch.float64)
+    positions = [torch.tensor(rec.obstacle_positions, dtype=torch.float64) for rec in records]
+    return forces, positions, run.membrane.control_points.detach().clone()
 
 
 class TubeModel:
-    """The tube scene's trajectory through ``heights`` as a differentiable function of (kappa, sigma).
+    """The trajectory of ``scene`` through the obstacle positions as a differentiable function of (kappa, sigma).
 
     Args:
-        n: grid points per side.
+        scene: the scene (scene_of), its solver settings those of every solve.
         heights: (K,) obstacle heights in nm, in order.
+        hold_chart: every step in a chart held at a reference (normal unknowns; :meth:`set_references`
+            first), else every step from the last.
     """
 
-    def __init__(self, n: int, heights):
-        self.run = build(tube_scene(n, 10.0, float(heights[-1])))
+    def __init__(self, scene: Scene, heights, hold_chart: bool = False):
+        self.run = build(scene)
         self.problem = self.run.problem
         self.heights = list(heights)
-        s = self.run.settings.model_copy(update=dict(method="newton", newton_shift=1e-12, grad_tol=5e-9,
-                                                     fixed_point_tol=1e-8, max_outer=300, reparametrize=False))
-        self.settings = s
+        self.held = hold_chart
         names = ["bending.mu_bend", "tension.sigma", "obstacles.points"]
-        self.rebased = Equilibrium(self.problem, s, names)
-        self.held = Equilibrium(self.problem, s, names, hold_chart=True)
+        self.equilibrium = Equilibrium(self.problem, self.run.settings, names, hold_chart=self.held)
         self.flat = self.run.membrane.control_points.detach().clone()
-        self.points = self.run.obstacles.points.clone()
+        start = self.run.obstacles.points.clone()
+        self.positions = []  # the obstacles at each step, (M, 3) each
+        for z in self.heights:
+            points = start.clone()
+            points[0, 2] = z
+            self.positions.append(points)
         self.references = None  # the held charts' base shapes, one per height
 
-    def obstacle_points(self, z: float) -> torch.Tensor:
-        points = self.points.clone()
-        points[0, 2] = z
-        return points
+    def trajectory(self, kappa: torch.Tensor, sigma: torch.Tensor, equilibrium: Equilibrium | None = None) -> list:
+        """[(X_k, contact points of X_k)] for every step: each in its held chart (``hold_chart``), else from the
+        last; ``equilibrium``: another solver of the problem instead, each step from the last (set_references).
 
-    def trajectory(self, kappa: torch.Tensor, sigma: torch.Tensor, held: bool) -> list:
-        """[(X_k, contact points of X_k)] for every height; ``held``: each step in the chart of its reference."""
+        Nothing is carried back through the start of a step: with control points the equilibrium does not
+        depend on it, and a held chart's base is a constant."""
+        solve = self.equilibrium if equilibrium is None else equilibrium
         out, x = [], self.flat
-        for k, z in enumerate(self.heights):
-            theta = {"bending.mu_bend": kappa, "tension.sigma": sigma, "obstacles.points": self.obstacle_points(z)}
-            if held:
-                x = self.held(theta, self.references[k])
-            else:
-                x = self.rebased(theta, x.detach())
+        for k, points in enumerate(self.positions):
+            theta = {"bending.mu_bend": kappa, "tension.sigma": sigma, "obstacles.points": points}
+            held = self.held and equilibrium is None
+            x = solve(theta, self.references[k] if held else x.detach())
             out.append((x, self.problem.contact))
         return out
 
     def set_references(self, kappa: float, sigma: float) -> None:
-        """The held charts: the scene's own trajectory (re-based solves) at (kappa, sigma)."""
+        """The held charts (normal unknowns): the scene's own trajectory (re-based solves) at (kappa, sigma)."""
+        rebased = Equilibrium(self.problem, self.run.settings, self.equilibrium.names)
         with torch.no_grad():
             states = self.trajectory(torch.tensor(kappa, dtype=torch.float64),
-                                     torch.tensor(sigma, dtype=torch.float64), held=False)
+                                     torch.tensor(sigma, dtype=torch.float64), rebased)
         self.references = [x.detach().clone() for x, _ in states]
 
-    def observe(self, states) -> tuple[torch.Tensor, torch.Tensor]:
-        """(forces (K,) pN, radii (J,) nm), differentiable in the states."""
+    def forces(self, states) -> torch.Tensor:
+        """(K,) the obstacle's push at each state, pN, differentiable in the states."""
         problem, mem = self.problem, self.run.membrane
         mu_push = problem.energy.terms["push"].mu_push
         forces = []
@@ -114,14 +155,21 @@ class TubeModel:
             at = evaluate_with(problem, x, lambda: mem.evaluate_points(contact.basis))
             d = ((at.points[0] - contact.images[0]) * at.normals[0]).sum()  # the obstacle's distance at s*
             forces.append(2 * mu_push * torch.clamp(-d, min=0.0))
-        x, _ = states[-1]
-        geo = evaluate_with(problem, x, lambda: mem(second_order=False))
+        return torch.stack(forces)
+
+    def radii(self, x: torch.Tensor) -> torch.Tensor:
+        """(J,) the radius profile of the shape ``x`` (control points) at the levels, nm, differentiable in x."""
+        geo = evaluate_with(self.problem, x, lambda: self.run.membrane(second_order=False))
         rho = torch.linalg.vector_norm(geo.points[:, :2] - L / 2, dim=1)
         radii = []
         for f in LEVELS:
             window = torch.exp(-0.5 * ((geo.points[:, 2] - f * self.heights[-1]) / WINDOW) ** 2) * geo.weights
             radii.append((window * rho).sum() / window.sum())
-        return torch.stack(forces), torch.stack(radii)
+        return torch.stack(radii)
+
+    def observe(self, states) -> tuple[torch.Tensor, torch.Tensor]:
+        """(forces (K,) pN, radii (J,) nm at the last state), differentiable in the states."""
+        return self.forces(states), self.radii(states[-1][0])
 
 
 def loss_of(forces, radii, measured) -> torch.Tensor:
@@ -141,14 +189,14 @@ def fit(model: TubeModel, measured, start, max_iter: int, echo=print) -> dict:
         optimizer.zero_grad()
         begin = time.perf_counter()
         theta = torch.exp(log_theta / SCALE)
-        states = model.trajectory(theta[0], theta[1], held=True)
+        states = model.trajectory(theta[0], theta[1])
         forward = time.perf_counter() - begin
         loss = loss_of(*model.observe(states), measured)
         begin = time.perf_counter()
         loss.backward()
         costs.append((time.perf_counter() - begin) / forward)
-        history.append({"loss": float(loss), "kappa": float(theta[0].detach()), "sigma": float(theta[1].detach())})
-        echo(f"evaluation {len(history):3d}: loss {float(loss):.4e}  kappa {history[-1]['kappa']:.4f} pN nm  "
+        history.append({"loss": float(loss.detach()), "kappa": float(theta[0].detach()), "sigma": float(theta[1].detach())})
+        echo(f"evaluation {len(history):3d}: loss {history[-1]['loss']:.4e}  kappa {history[-1]['kappa']:.4f} pN nm  "
              f"sigma {history[-1]['sigma']:.6f} pN/nm")
         return loss
 
@@ -163,7 +211,7 @@ def check_gradient(model: TubeModel, measured, start, step: float = 1e-3) -> tup
     values = [torch.tensor(v, dtype=torch.float64) for v in start]
     theta = [v.clone().requires_grad_(True) for v in values]
     begin = time.perf_counter()
-    states = model.trajectory(theta[0], theta[1], held=True)
+    states = model.trajectory(theta[0], theta[1])
     forward = time.perf_counter() - begin
     loss = loss_of(*model.observe(states), measured)
     begin = time.perf_counter()
@@ -172,7 +220,7 @@ def check_gradient(model: TubeModel, measured, start, step: float = 1e-3) -> tup
 
     def full(v):
         with torch.no_grad():
-            return float(loss_of(*model.observe(model.trajectory(v[0], v[1], held=True)), measured))
+            return float(loss_of(*model.observe(model.trajectory(v[0], v[1])), measured))
 
     worst = 0.0
     for i in range(2):
@@ -183,7 +231,24 @@ def check_gradient(model: TubeModel, measured, start, step: float = 1e-3) -> tup
     return worst, cost
 
 
-def figure(path: Path, model: TubeModel, measured, fitted, start_curves, history) -> None:
+def standard_errors(model: TubeModel, kappa: float, sigma: float) -> tuple[float, float]:
+    """(std of ln kappa, std of ln sigma) that 1 nm of independent noise on every radius gives the fit (the forces
+    noise-free), linearized at (kappa, sigma): cov = A^-1 J_R^T J_R A^-1 with A = J^T J, J the implicit Jacobian
+    of the observations in (ln kappa, ln sigma) (one backward pass per observation)."""
+    theta = [torch.tensor(v, dtype=torch.float64, requires_grad=True) for v in (kappa, sigma)]
+    forces, radii = model.observe(model.trajectory(*theta))
+    rows = []
+    for value in torch.cat([forces, radii]):
+        grads = torch.autograd.grad(value, theta, retain_graph=True)
+        rows.append([float(g * t.detach()) for g, t in zip(grads, theta)])  # d/d ln theta = theta d/d theta
+    jac = np.asarray(rows)  # (K + J, 2)
+    inverse = np.linalg.inv(jac.T @ jac)
+    radial = jac[len(forces):]
+    cov = inverse @ (radial.T @ radial) @ inverse
+    return tuple(float(v) for v in np.sqrt(np.diag(cov)))
+
+
+def figure(path: Path, model: TubeModel, measured, fitted, start_curves, history, unknowns: str) -> None:
     from matplotlib.figure import Figure
 
     fig = Figure(figsize=(13.0, 4.0))
@@ -202,7 +267,7 @@ def figure(path: Path, model: TubeModel, measured, fitted, start_curves, history
     ax.legend()
     ax = fig.add_subplot(1, 3, 3)
     ax.semilogy([h["loss"] for h in history], "o-", ms=3)
-    ax.set(xlabel="evaluation", ylabel="loss", title="loss history (LBFGS)")
+    ax.set(xlabel="evaluation", ylabel="loss", title=f"loss history (LBFGS), {unknowns} unknowns")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
 
@@ -215,6 +280,9 @@ def main(argv=None) -> dict:
     parser.add_argument("--noise", type=float, default=0.0, help="nm of Gaussian noise on the measured radii")
     parser.add_argument("--max-iter", type=int, default=20, help="LBFGS iterations")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--unknowns", choices=UNKNOWNS, default="control_points",
+                        help="control_points: the measurement by the ordinary time loop; normal: the former mode, "
+                             "measurement and fit in held charts")
     args = parser.parse_args(argv)
     if args.n < 5:
         parser.error(f"--n must be at least 5, got {args.n}")
@@ -224,38 +292,50 @@ def main(argv=None) -> dict:
         parser.error(f"--noise must be >= 0, got {args.noise}")
     torch.set_num_threads(1)
     begin = time.perf_counter()
-    model = TubeModel(args.n, args.heights)
+    scene = scene_of(args.n, args.heights, args.unknowns)  # at the hidden kappa and sigma of the tube scene
+    model = TubeModel(scene, args.heights, hold_chart=args.unknowns == "normal")
     start = (START_OFF[0] * KAPPA, START_OFF[1] * SIGMA)
-    model.set_references(*start)  # the charts: the scene's own trajectory at the starting guess
-    with torch.no_grad():  # the measurement: the equilibria at the hidden values, in the same charts
-        states = model.trajectory(torch.tensor(KAPPA, dtype=torch.float64), torch.tensor(SIGMA, dtype=torch.float64),
-                                  held=True)
-        forces, radii = model.observe(states)
+    hidden = (torch.tensor(KAPPA, dtype=torch.float64), torch.tensor(SIGMA, dtype=torch.float64))
+    if args.unknowns == "control_points":  # the measurement: the ordinary time loop at the hidden values
+        forces, model.positions, x_end = measure(scene)
+        with torch.no_grad():
+            radii = model.radii(x_end)
+    else:  # the equilibria at the hidden values, in the charts of the scene's own trajectory at the starting guess
+        model.set_references(*start)
+        with torch.no_grad():
+            forces, radii = model.observe(model.trajectory(*hidden))
     noise = torch.randn(radii.shape, generator=torch.Generator().manual_seed(args.seed), dtype=torch.float64)
     measured = (forces.detach(), (radii + args.noise * noise).detach())
     print(f"measured: forces {[round(float(f), 4) for f in forces]} pN, radii {[round(float(r), 2) for r in radii]} nm")
+    with torch.no_grad():  # the fit's model at the hidden values against the noiseless measurement
+        loss_at_truth = float(loss_of(*model.observe(model.trajectory(*hidden)), (forces, radii)))
+    print(f"the fit's loss at the hidden values against the noiseless measurement: {loss_at_truth:.2e}")
     fd_error, cost = check_gradient(model, measured, start)
     print(f"implicit gradient against central differences of full trajectories: {fd_error:.2e}; "
           f"one gradient costs {cost:.3f} forward trajectories")
     with torch.no_grad():
-        start_curves = model.observe(model.trajectory(torch.tensor(start[0], dtype=torch.float64), torch.tensor(start[1], dtype=torch.float64), held=True))
+        start_curves = model.observe(model.trajectory(*(torch.tensor(v, dtype=torch.float64) for v in start)))
     result = fit(model, measured, start, args.max_iter)
     with torch.no_grad():
         fitted = model.observe(model.trajectory(torch.tensor(result["kappa"], dtype=torch.float64),
-                                                torch.tensor(result["sigma"], dtype=torch.float64), held=True))
+                                                torch.tensor(result["sigma"], dtype=torch.float64)))
+    spread = standard_errors(model, result["kappa"], result["sigma"])
+    print(f"1 nm of noise on the radii gives the fit a relative standard error of {spread[0]:.3f} in kappa and "
+          f"{spread[1]:.3f} in sigma")
     summary = {
         "kappa_true": KAPPA, "sigma_true": SIGMA, "kappa_fit": result["kappa"], "sigma_fit": result["sigma"],
         "kappa_rel_error": abs(result["kappa"] / KAPPA - 1), "sigma_rel_error": abs(result["sigma"] / SIGMA - 1),
         "fd_rel_error": fd_error, "gradient_cost": cost,
-        "gradient_cost_fit": float(np.median(result["costs"])),
-        "n": args.n, "heights": args.heights, "noise": args.noise, "seed": args.seed,
+        "gradient_cost_fit": float(np.median(result["costs"])), "loss_at_truth": loss_at_truth,
+        "rel_std_per_nm": {"kappa": spread[0], "sigma": spread[1]},
+        "n": args.n, "heights": args.heights, "noise": args.noise, "seed": args.seed, "unknowns": args.unknowns,
         "start": {"kappa": start[0], "sigma": start[1]},
         "measured": {"forces": measured[0].tolist(), "radii": measured[1].tolist()},
         "fitted": {"forces": fitted[0].tolist(), "radii": fitted[1].tolist()},
         "loss_history": result["history"],
     }
     args.out.mkdir(parents=True, exist_ok=True)
-    figure(args.out / "inverse_tube.png", model, measured, fitted, start_curves, result["history"])
+    figure(args.out / "inverse_tube.png", model, measured, fitted, start_curves, result["history"], args.unknowns)
     summary["wall_time"] = time.perf_counter() - begin
     (args.out / "summary.json").write_text(json.dumps(summary, indent=1))
     print(f"kappa {result['kappa']:.4f} (true {KAPPA}), sigma {result['sigma']:.6f} (true {SIGMA}); "

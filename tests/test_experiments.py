@@ -139,8 +139,10 @@ def test_tethered_obstacles_script_refuses_a_used_folder_and_names_unconverged_s
 
 
 def test_inverse_tube_recovers_kappa_and_sigma(tmp_path):
-    """experiments/inverse_tube.py on two heights: summary.json with its keys, kappa and sigma within 1 %, the
-    implicit gradient within 1e-5 of central differences of full trajectories, and a figure."""
+    """experiments/inverse_tube.py on two heights, measured by the ordinary time loop with control-point unknowns:
+    summary.json with its keys, the fit's solves landing where the time loop's did (the loss at the hidden values
+    at round-off), kappa and sigma within 1 %, the implicit gradient within 1e-5 of central differences of full
+    trajectories, and a figure."""
     import json
 
     import matplotlib.image
@@ -150,10 +152,30 @@ def test_inverse_tube_recovers_kappa_and_sigma(tmp_path):
                     "--heights", "10", "20", "--max-iter", "12"], check=True, capture_output=True, timeout=600)
     summary = json.loads((out / "summary.json").read_text())
     for key in ("kappa_true", "sigma_true", "kappa_fit", "sigma_fit", "fd_rel_error", "gradient_cost", "wall_time",
-                "loss_history"):
+                "loss_history", "loss_at_truth", "rel_std_per_nm"):
         assert key in summary, key
+    assert summary["unknowns"] == "control_points"
+    assert summary["loss_at_truth"] < 1e-10 * summary["loss_history"][0]["loss"]
     assert abs(summary["kappa_fit"] / summary["kappa_true"] - 1) <= 0.01
     assert abs(summary["sigma_fit"] / summary["sigma_true"] - 1) <= 0.01
     assert summary["fd_rel_error"] <= 1e-5
     assert summary["loss_history"][-1]["loss"] < 1e-6 * summary["loss_history"][0]["loss"]
     assert matplotlib.image.imread(out / "inverse_tube.png").shape[0] > 100
+
+
+def test_tube_regularity_solves_the_inverse_tube_scene_at_one_height(load_script, capsys):
+    """experiments/tube_regularity.py at 10 nm: the conformal regularity (0.1 pN/nm) and the mesh regularity at a
+    smaller weight (0.03 pN/nm) give forces within 1 % (both near their limit of zero weight), the
+    parametrization stays regular; a weight of zero is refused."""
+    script = load_script("experiments/tube_regularity.py")
+    forces = {}
+    for regularity, weight in (("conformal", "0.1"), ("mesh", "0.03")):
+        lines = script.main(["--regularity", regularity, "--weight", weight, "--heights", "10"])
+        forces[regularity] = float(re.search(r"forces \[(\d+\.\d+)\] pN", lines[0]).group(1))
+        low, high = map(float, re.search(r"sqrt\(a\)/sqrt\(a0\) (\d+\.\d+)\.\.(\d+\.\d+)", lines[2]).groups())
+        assert 0.95 < low <= high < 1.2, (regularity, low, high)
+    assert 2.0 < forces["conformal"] < 2.5
+    assert abs(forces["conformal"] / forces["mesh"] - 1) < 0.01, forces
+    with pytest.raises(SystemExit) as exit_info:
+        script.main(["--weight", "0"])
+    assert exit_info.value.code == 2 and "--weight must be > 0" in capsys.readouterr().err

@@ -15,8 +15,8 @@ What is held.  The unknowns are the solver's (``settings.coordinates``) at X*: t
 themselves, or their displacements along the normals at X* (the chart X = X* + V u, V held at X*),
 so with normal coordinates dX*/dtheta = V du/dtheta is the derivative in that chart.  The frozen
 shape M* and the contact points s* are not held: the derivative is that of the fixed point.  The
-references of the solve (the friction's r_ref, the start shape) depend on ``start``; the mesh
-regularity's reference (the initial shape) and everything a process changes between the steps
+references of the solve (the friction's r_ref, the start shape) depend on ``start``; the mesh and
+conformal regularities' reference (the initial shape) and everything a process changes between the steps
 (re-parametrization, predictors, ruptures) are held.  A trajectory is a chain of calls, each started
 from the last one's X (:func:`trajectory`), and autograd carries the gradient back through it.
 

@@ -144,3 +144,28 @@ def test_a_coupled_run_resumes_bitwise():
     data = _coupled_scene(count=16)
     a, b = _states(data, 4), _states(data, 4, restart_at=2)
     assert_same(a.to_dict(), b.to_dict())
+
+
+def test_an_end_that_has_grown_its_whole_step_keeps_a_finite_energy_and_gradient():
+    # the state of a 17 x 33 lamellipodium run at t = 6 s (seed 0) that stopped on a NaN: an end pointing
+    # away from the normal (c < 0) that had taken the step's whole growth dt v_max = 32.4 nm to a hair,
+    # where base + x rounded past dt v_max and the entropy's logarithm was NaN
+    span = DT * CONFIG.monomer_length * CONFIG.k_p_max
+    d = torch.tensor([-20.836209836720084, -30.0, 1.0], dtype=F64)
+    tethered = torch.tensor([False, False, True])
+    c = torch.tensor([-0.2502421379017727, 1.0, 0.5], dtype=F64)
+    base = torch.tensor([32.39999999331791, 5.3, 0.0], dtype=F64)
+    x, slope = optimal_growth(LAW, d, tethered, c, DT, CONFIG, base)
+    g = base + x
+    assert bool(((g >= 0) & (g <= span)).all()) and bool(torch.isfinite(slope).all())
+    assert g[0] == pytest.approx(span, abs=1e-8) and g[1] < 1e-12  # all the way, and stalled
+    term = GrowthTerm(LAW, CONFIG)
+    _set(term, c, torch.ones(3, dtype=torch.bool))
+    term.base = base.clone()  # the growth taken so far (GrowthTerm.advance)
+    dd = d.clone().requires_grad_(True)
+    energy = term(EnergyInputs(geometry=None, distances=dd, tethered=tethered))
+    (grad,) = torch.autograd.grad(energy, dd)
+    assert math.isfinite(float(energy.detach())) and bool(torch.isfinite(grad).all())
+    # away from the bounds the gradient is still the envelope's e'(d - c x*), less the plain terms' e'(d)
+    envelope = LAW.slope(d[2:] - c[2:] * x[2:], tethered[2:]) - LAW.slope(d[2:], tethered[2:])
+    assert float(grad[2]) == pytest.approx(float(envelope), rel=1e-9)

@@ -58,8 +58,17 @@ def _entropy(v: torch.Tensor, v_max: float) -> torch.Tensor:
 
 
 def dissipation(g: torch.Tensor, cosine: torch.Tensor, dt: float, config: ActinConfig) -> torch.Tensor:
-    """Psi(g) (M,), pN nm, for growths g (M,) in (0, dt v_max) (module docstring)."""
+    """Psi(g) (M,), pN nm, for growths g (M,) in [0, dt v_max] (module docstring).
+
+    g is clamped to just inside that range: the growth of an end that grew all its step, or of a
+    stalled one (v ~ 1e-30 nm/s under tens of pN), is not representable beside the growth already
+    taken, and base + x rounds onto or past an end of the range, where the entropy's logarithm or
+    its derivative is not finite (a 17 x 33 lamellipodium run stopped on such a NaN).  Psi is
+    continuous there, so the value moves by nothing measurable (tests/test_growth.py).
+    """
     l, v_max = config.monomer_length, config.monomer_length * config.k_p_max
+    span = dt * v_max
+    g = g.clamp(span * 1e-300, span * (1.0 - 1e-15))
     return -cosine * (0.5 * config.f_stall) * g - (config.kT / (config.gamma * l)) * dt * _entropy(g / dt, v_max)
 
 
@@ -121,16 +130,19 @@ def optimal_growth(law: ContactLaw, d: torch.Tensor, tethered: torch.Tensor, cos
     convex (push, the tether below its cap), so the bracket keeps a root.
     """
     base = torch.zeros_like(d) if base is None else base
-    high = dt * config.monomer_length * config.k_p_max - base
-    low = -base
+    # bisected in the total growth g = base + x in (0, dt v_max), which stays positive however small
+    # (a stalled end's), rather than in x, where base + x would round to 0 or below
+    high = torch.full_like(d, dt * config.monomer_length * config.k_p_max)
+    low = torch.zeros_like(d)
     for _ in range(BISECTIONS):
         mid = 0.5 * (low + high)
-        above = dissipation_slope(base + mid, cosine, dt, config) - cosine * law.slope(d - cosine * mid, tethered) >= 0
+        above = dissipation_slope(mid, cosine, dt, config) - cosine * law.slope(d - cosine * (mid - base), tethered) >= 0
         high = torch.where(above, mid, high)
         low = torch.where(above, low, mid)
-    x = 0.5 * (low + high)
+    g = 0.5 * (low + high)
+    x = g - base
     e2 = law.curvature(d - cosine * x, tethered)
-    slope = cosine * e2 / (dissipation_curvature(base + x, dt, config) + cosine**2 * e2)
+    slope = cosine * e2 / (dissipation_curvature(g, dt, config) + cosine**2 * e2)
     return x, slope
 
 

@@ -122,16 +122,21 @@ def tube():
     return run, eq, settings, values, grads, c, x.detach().clone()
 
 
-def test_the_tube_gradient_matches_finite_differences_in_the_held_chart(tube):
-    run, eq, settings, values, grads, c, x_star = tube
-    held = Equilibrium(run.problem, settings, eq.names, hold_chart=True)  # full solves from X*, chart held there
-    errors = check_against_differences(eq, held, values, grads, c, x_star)
+def assert_tube_errors(errors: dict) -> None:
+    """Each parameter's implicit gradient within TOL of its differences; F_max read by no engaged anchor."""
     for name, (implicit, fd) in errors.items():
         if name == "tether.f_max":  # every anchor engaged below its cap: the equilibrium does not read F_max
             assert implicit == 0.0 and abs(fd) < 1e-9
             continue
         assert abs(fd) > 1e-8, name
         assert relative_error(implicit, fd) <= TOL, (name, implicit, fd)
+
+
+def test_the_tube_gradient_matches_finite_differences_in_the_held_chart(tube):
+    run, eq, settings, values, grads, c, x_star = tube
+    held = Equilibrium(run.problem, settings, eq.names, hold_chart=True)  # full solves from X*, chart held there
+    errors = check_against_differences(eq, held, values, grads, c, x_star)
+    assert_tube_errors(errors)
 
 
 TUBE_NAMES = ["bending.mu_bend", "tension.sigma", "tether.mu_tether", "tether.f_max", "push.mu_push", "obstacles.points"]
@@ -171,12 +176,7 @@ def test_the_tube_gradient_in_control_points_matches_finite_differences_of_ordin
     assert eq.stats.smallest_eigenvalue > 1e-8 * eq.stats.largest_eigenvalue  # the tangential modes are held
     assert float(run.problem.obstacle_forces()["push"][0]) > 1.0
     errors = check_against_differences(eq, eq, values, grads, c, x_star)
-    for name, (implicit, fd) in errors.items():
-        if name == "tether.f_max":  # every anchor engaged below its cap: the equilibrium does not read F_max
-            assert implicit == 0.0 and abs(fd) < 1e-9
-            continue
-        assert abs(fd) > 1e-8, name
-        assert relative_error(implicit, fd) <= TOL, (name, implicit, fd)
+    assert_tube_errors(errors)
 
 
 def test_the_control_point_equilibrium_does_not_depend_on_the_path(tube_xyz):

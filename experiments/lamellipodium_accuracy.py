@@ -197,28 +197,41 @@ def table(rows: list[dict], duration: float) -> str:
     return "\n".join([head, *body])
 
 
-def plot(rows: list[dict], path: Path) -> None:
+def plot(rows: list[dict], runs: list[dict], path: Path) -> None:
+    """Left: the thickness of each setting (mean, bars two standard deviations over the seeds) against the
+    wall time of a run, one curve per sweep.  Right: each setting's orientation histogram, pooled over the
+    seeds and normalized, the references drawn thick."""
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(11, 4.2), constrained_layout=True)
+    fig = Figure(figsize=(12, 4.6), constrained_layout=True)
     axes = fig.subplots(1, 2)
     for sweep, marker in (("resolution", "o"), ("time step", "s")):
-        group = [r for r in rows if r["sweep"] == sweep and not r["reference"]]
+        group = [r for r in rows if r["sweep"] == sweep]
         if not group:
             continue
         x = [r["wall_time"] for r in group]
-        axes[0].errorbar(x, [abs(r["thickness_diff"]) for r in group], yerr=[2 * r["thickness_se"] for r in group],
+        axes[0].errorbar(x, [r["thickness_mean"] for r in group], yerr=[2 * r["thickness_sd"] for r in group],
                          marker=marker, capsize=3, label=sweep)
-        axes[1].plot(x, [r["orientation_tv"] for r in group], marker=marker, label=sweep)
-        axes[1].axhline(group[0]["orientation_floor"], ls=":", color=axes[1].lines[-1].get_color(),
-                        label=f"{sweep}: seeds' own spread")
         for r, xi in zip(group, x):
-            axes[0].annotate(r["setting"], (xi, abs(r["thickness_diff"])), fontsize=7, xytext=(3, 3),
-                             textcoords="offset points")
-    axes[0].set(xlabel="wall time of a run (s)", ylabel="|thickness - reference| (nm), bars: 2 standard errors",
-                title="thickness against the sweep's finest setting")
-    axes[1].set(xlabel="wall time of a run (s)", ylabel="total-variation distance",
-                title="orientation histogram against the finest setting")
+            axes[0].annotate(r["setting"] + (" (reference)" if r["reference"] else ""), (xi, r["thickness_mean"]),
+                             fontsize=7, xytext=(4, 4), textcoords="offset points")
+    axes[0].set(xscale="log", xlabel="wall time of a run (s)", ylabel="thickness at the end (nm), bars: 2 sd",
+                title="thickness against cost")
+    shown = set()
+    for r in rows:
+        if r["setting"] in shown:
+            continue
+        shown.add(r["setting"])
+        mine = [q for q in runs if q["setting"] == r["setting"] and q["sweep"] == r["sweep"]]
+        counts = np.sum([q["counts"] for q in mine], axis=0).astype(float)
+        edges = np.asarray(mine[0]["edges"])
+        if counts.sum() == 0:
+            continue
+        centres = 0.5 * (edges[1:] + edges[:-1])
+        axes[1].step(centres, counts / counts.sum(), where="mid", lw=2.2 if r["reference"] else 1.2,
+                     label=f"{r['setting']} ({len(mine)} seeds)")
+    axes[1].set(xlabel="angle to the protrusion direction (degrees)", ylabel="fraction of uncapped ends",
+                title="orientation histogram at the end, pooled over the seeds")
     for ax in axes:
         ax.legend(fontsize=8)
         ax.grid(alpha=0.3)
@@ -256,7 +269,7 @@ def lamellipodium_study(out: Path, duration: float = 60.0, seeds=(0, 1, 2), jobs
                                                 "settings": rows}, indent=1))
     text = table(rows, duration) + "\n\nRecommendation:\n" + "\n".join(recommend(rows)) + "\n"
     (out / "table.md").write_text(text)
-    plot(rows, out / "accuracy.png")
+    plot(rows, runs, out / "accuracy.png")
     return runs, rows
 
 

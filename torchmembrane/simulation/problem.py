@@ -171,17 +171,12 @@ class QuasistaticProblem(nn.Module):
             return float("inf")
         if new.params.shape[0] == 0:
             return 0.0
-        moves = torch.linalg.vector_norm(self._param_step(new.params, old.params), dim=-1)
+        ds = new.params - old.params
+        ds[:, 0] = torch.remainder(ds[:, 0] + self.membrane.grid.x_max / 2, self.membrane.grid.x_max) - self.membrane.grid.x_max / 2
+        moves = torch.linalg.vector_norm(ds, dim=-1)
         if old_loaded is not None and old_loaded.shape == self._loaded.shape:
             moves = torch.where(old_loaded | self._loaded, moves, torch.zeros_like(moves))
         return float(moves.max())
-
-    def _param_step(self, s: torch.Tensor, start: torch.Tensor) -> torch.Tensor:
-        """s - start (M, 2) in parameter space, s1 the short way round the periodic x."""
-        ds = s - start
-        x_max = self.membrane.grid.x_max
-        ds[:, 0] = torch.remainder(ds[:, 0] + x_max / 2, x_max) - x_max / 2
-        return ds
 
     def contact_loads(self) -> torch.Tensor:
         """(M,) bool: the frozen contacts that carry a force, dE/dd_i != 0 (all of them when unsure).
@@ -202,8 +197,7 @@ class QuasistaticProblem(nn.Module):
             d = _distance.normal_plane_distance(geo.points, geo.normals, self.contact.images)
         with torch.enable_grad():
             d = d.detach().requires_grad_(True)
-            inputs = EnergyInputs(geometry=geo, distances=d, tethered=self.obstacles.tethered, obstacles=self.obstacles)
-            total = sum(t(inputs) for t in self._contact)
+            total = self._contact_terms(geo, d)
             (grad,) = torch.autograd.grad(total, d, allow_unused=True) if total.requires_grad else (None,)
         return torch.zeros(m, dtype=torch.bool, device=d.device) if grad is None else grad != 0
 
@@ -284,8 +278,12 @@ class QuasistaticProblem(nn.Module):
     def contact_energy(self, derivs: torch.Tensor) -> torch.Tensor:
         """Sum of the contact-local effects' terms as a function of D (6, M, 3) at the frozen contact points."""
         geo = self.membrane.geometry_at(derivs, self.contact.basis)
-        d = _distance.normal_plane_distance(geo.points, geo.normals, self.contact.images)
-        inputs = EnergyInputs(geometry=geo, distances=d, tethered=self.obstacles.tethered, obstacles=self.obstacles)
+        return self._contact_terms(geo, _distance.normal_plane_distance(geo.points, geo.normals, self.contact.images))
+
+    def _contact_terms(self, geometry: Geometry, distances: torch.Tensor) -> torch.Tensor:
+        """The contact-local terms' sum at the frozen contacts, with these distances (M,)."""
+        inputs = EnergyInputs(geometry=geometry, distances=distances, tethered=self.obstacles.tethered,
+                              obstacles=self.obstacles)
         return torch.stack([t(inputs) for t in self._contact]).sum()
 
     def exact_hessian(self, directions: torch.Tensor, reduction=None, modes: torch.Tensor | None = None

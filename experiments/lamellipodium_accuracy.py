@@ -28,6 +28,7 @@ The reference of each sweep is its finest setting (17 x 33; dt = 0.05 s).  Times
 solver wall time of a run (``summary.json`` ``wall_time``), the mean over the seeds.
 Writes ``DIR/study.json`` (every run and every setting), ``DIR/table.md`` and
 ``DIR/accuracy.png``.  ``--report-only`` runs nothing and reports the runs finished so far.
+Exit code 0, or 3 when steps missed their tolerance, 1 when a run failed (its checkpoints kept).
 ``--quick``: 7 x 13 and 9 x 17, dt 0.1 and 0.05, 0.3 s, seeds 0 and 1 (for the tests).
 In accuracy_vs_time.py this is the study ``lamellipodium``.
 """
@@ -304,9 +305,18 @@ def main(argv=None) -> int:
         parser.error(f"--jobs must be >= 1, got {args.jobs}")
     if len(set(args.seeds)) < 2:
         parser.error("--seeds needs at least two different seeds (the spread between them is the noise)")
-    _, rows = lamellipodium_study(args.out, args.duration, tuple(args.seeds), args.jobs, args.quick,
-                                  args.report_only)
+    try:
+        _, rows = lamellipodium_study(args.out, args.duration, tuple(args.seeds), args.jobs, args.quick,
+                                      args.report_only)
+    except (RuntimeError, FloatingPointError) as error:  # a run that failed keeps its checkpoints
+        print(f"lamellipodium_accuracy: {error}", file=sys.stderr)
+        return 1
     print((args.out / "table.md").read_text())
+    unconverged = sum(r["unconverged"] for r in rows)
+    if unconverged:  # as torchmembrane run: done, but not every step an equilibrium
+        print(f"lamellipodium_accuracy: {unconverged} steps of the runs missed their tolerance (table.md)",
+              file=sys.stderr)
+        return 3
     return 0
 
 

@@ -63,8 +63,10 @@ def test_the_quick_study_runs_every_setting_and_writes_its_table_and_figure(tmp_
     out = tmp_path / "study"
     proc = subprocess.run([sys.executable, str(ROOT / "experiments" / "lamellipodium_accuracy.py"), "--out", str(out),
                            "--quick", "--jobs", "2"], capture_output=True, text=True, timeout=900)
-    assert proc.returncode == 0, proc.stderr[-2000:]
     data = json.loads((out / "study.json").read_text())
+    unconverged = sum(r["unconverged"] for r in data["settings"])
+    assert proc.returncode == (3 if unconverged else 0), proc.stderr[-2000:]  # 3: steps missed their tolerance
+    assert ("missed their tolerance" in proc.stderr) == bool(unconverged) and "Recommendation" in proc.stdout
     assert len(data["runs"]) == 8 and len(data["settings"]) == 4
     assert len({r["slug"] for r in data["runs"]}) == 3  # 7 x 13 at dt 0.1 is run once for both sweeps
     assert all(np.isfinite(r["thickness"]) and sum(r["counts"]) > 0 for r in data["runs"])

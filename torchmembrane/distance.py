@@ -223,10 +223,16 @@ def _image(obstacles: torch.Tensor, image: torch.Tensor, x_max: float) -> torch.
     return obstacles - shift
 
 
-def _objective(membrane, s: torch.Tensor, obstacles: torch.Tensor):
-    geo = membrane.evaluate(s)
-    e = geo.points - obstacles  # (M, 3)
-    return geo, e, 0.5 * (e * e).sum(-1)
+def _objective(membrane, y: torch.Tensor, s: torch.Tensor, obstacles: torch.Tensor):
+    """r - F and its parameter derivatives at s (M, 2), and f = |r - F|^2 / 2 (no Geometry built).
+
+    Returns e (M, 3), the five derivatives r_1, r_2, r_11, r_12, r_22 (each (M, 3)) and f (M,);
+    ``y`` (C, 3) is the membrane's periodic part, evaluated once per projection.
+    """
+    basis = membrane.basis.at(s)
+    r, *rest = membrane._with_affine(membrane.basis.evaluate(y, basis), s[:, 0])
+    e = r - obstacles
+    return e, rest, 0.5 * (e * e).sum(-1)
 
 
 def project(membrane, obstacles: torch.Tensor, start: torch.Tensor, steps: int = 12, tol: float = 1e-10) -> torch.Tensor:
@@ -237,43 +243,56 @@ def project(membrane, obstacles: torch.Tensor, start: torch.Tensor, steps: int =
     cell and halved until f does not grow.  s2 is kept in [0, L2] (on an edge with the
     step pointing out, a one-dimensional step in s1); s1 is free (the membrane is
     periodic).  ``obstacles`` (M, 3) must be the images nearest to ``start``.
+
+    Each point iterates on its own and leaves the active set when its step is below
+    ``tol`` cells (converged) or when eight halvings did not keep f from growing (stalled:
+    from an unchanged s the next step would be the same); only active points are evaluated.
     """
     grid = membrane.grid
     step_max = min(grid.h1, grid.h2)
     with torch.no_grad():
+        y = membrane.periodic_part()
         s = start.detach().clone()
         slack = (1e-13 * step_max) ** 2
-        geo, e, f = _objective(membrane, s, obstacles)
+        active = torch.arange(s.shape[0], device=s.device)
+        sa, fa = s, obstacles
+        e, (r1, r2, r11, r12, r22), f = _objective(membrane, y, sa, fa)
         for _ in range(steps):
-            g1, g2 = (geo.r1 * e).sum(-1), (geo.r2 * e).sum(-1)
-            a11, a12, a22 = (geo.r1 * geo.r1).sum(-1), (geo.r1 * geo.r2).sum(-1), (geo.r2 * geo.r2).sum(-1)
-            h11, h12, h22 = a11 + (geo.r11 * e).sum(-1), a12 + (geo.r12 * e).sum(-1), a22 + (geo.r22 * e).sum(-1)
+            g1, g2 = (r1 * e).sum(-1), (r2 * e).sum(-1)
+            a11, a12, a22 = (r1 * r1).sum(-1), (r1 * r2).sum(-1), (r2 * r2).sum(-1)
+            h11, h12, h22 = a11 + (r11 * e).sum(-1), a12 + (r12 * e).sum(-1), a22 + (r22 * e).sum(-1)
             newton = (h11 > 0) & (h11 * h22 - h12**2 > 1e-12 * a11 * a22)
             h11, h12, h22 = torch.where(newton, h11, a11), torch.where(newton, h12, a12), torch.where(newton, h22, a22)
             det = h11 * h22 - h12**2
             ds1, ds2 = -(h22 * g1 - h12 * g2) / det, -(h11 * g2 - h12 * g1) / det
-            outward = ((s[:, 1] <= 0) & (ds2 < 0)) | ((s[:, 1] >= grid.L2) & (ds2 > 0))
+            outward = ((sa[:, 1] <= 0) & (ds2 < 0)) | ((sa[:, 1] >= grid.L2) & (ds2 > 0))
             ds1 = torch.where(outward, -g1 / h11, ds1)
             ds2 = torch.where(outward, torch.zeros_like(ds2), ds2)
-            ds = torch.stack([ds1, ds2], -1)  # (M, 2)
+            ds = torch.stack([ds1, ds2], -1)  # (A, 2)
             length = torch.linalg.vector_norm(ds, dim=-1)
-            if length.max().item() <= tol * step_max:
+            going = length > tol * step_max
+            if not bool(going.all()):  # the converged points keep their s
+                active, sa, fa, ds, length, f = (active[going], sa[going], fa[going], ds[going], length[going], f[going])
+            if active.shape[0] == 0:
                 break
             ds = ds * torch.clamp(step_max / length.clamp_min(1e-300), max=1.0)[:, None]
             t = torch.ones_like(f)
             for _ in range(8):  # halve the step of every point whose f grew
-                trial = s + t[:, None] * ds
+                trial = sa + t[:, None] * ds
                 trial = torch.stack([trial[:, 0], trial[:, 1].clamp(0.0, grid.L2)], -1)
-                trial_geo, trial_e, trial_f = _objective(membrane, trial, obstacles)
+                trial_e, trial_d, trial_f = _objective(membrane, y, trial, fa)
                 ok = trial_f <= f * (1 + 1e-12) + slack  # rounding must not stall converged points
-                if ok.all():
+                if bool(ok.all()):
                     break
                 t = torch.where(ok, t, 0.5 * t)
-            if ok.all():
-                s, geo, e, f = trial, trial_geo, trial_e, trial_f
-            else:
-                s = torch.where(ok[:, None], trial, s)
-                geo, e, f = _objective(membrane, s, obstacles)
+            s[active] = torch.where(ok[:, None], trial, sa)
+            if not bool(ok.all()):  # the stalled points keep their s
+                active, trial, fa = active[ok], trial[ok], fa[ok]
+                trial_e, trial_f = trial_e[ok], trial_f[ok]
+                trial_d = [d[ok] for d in trial_d]
+            sa, e, (r1, r2, r11, r12, r22), f = trial, trial_e, trial_d, trial_f
+            if active.shape[0] == 0:
+                break
     return s
 
 

@@ -244,9 +244,10 @@ def project(membrane, obstacles: torch.Tensor, start: torch.Tensor, steps: int =
     step pointing out, a one-dimensional step in s1); s1 is free (the membrane is
     periodic).  ``obstacles`` (M, 3) must be the images nearest to ``start``.
 
-    Each point iterates on its own and leaves the active set when its step is below
-    ``tol`` cells (converged) or when eight halvings did not keep f from growing (stalled:
-    from an unchanged s the next step would be the same); only active points are evaluated.
+    The iteration stops when every step is below ``tol`` cells.  A point leaves it early
+    when eight halvings did not keep its f from growing (stalled: from an unchanged s its
+    next step would be the same, so it would only hold the others back); only the points
+    still iterating are evaluated.
     """
     grid = membrane.grid
     step_max = min(grid.h1, grid.h2)
@@ -270,10 +271,7 @@ def project(membrane, obstacles: torch.Tensor, start: torch.Tensor, steps: int =
             ds2 = torch.where(outward, torch.zeros_like(ds2), ds2)
             ds = torch.stack([ds1, ds2], -1)  # (A, 2)
             length = torch.linalg.vector_norm(ds, dim=-1)
-            going = length > tol * step_max
-            if not bool(going.all()):  # the converged points keep their s
-                active, sa, fa, ds, length, f = (active[going], sa[going], fa[going], ds[going], length[going], f[going])
-            if active.shape[0] == 0:
+            if length.max().item() <= tol * step_max:
                 break
             ds = ds * torch.clamp(step_max / length.clamp_min(1e-300), max=1.0)[:, None]
             t = torch.ones_like(f)

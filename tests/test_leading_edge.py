@@ -129,6 +129,34 @@ def test_the_band_terms_pass_gradcheck(term):
     assert gradcheck_energy(band_membrane(), lambda m: term(m()))
 
 
+@pytest.mark.parametrize("term", [Inextensibility(0.5, 60.0, 40.0), EdgeBending(1e2, 60.0, 40.0, 0.02),
+                                  EdgeCurvature(1e1, 60.0, 40.0, 0.02)], ids=lambda t: type(t).__name__)
+def test_the_band_terms_closed_form_blocks_equal_autograd_through_the_geometry(term):
+    from torchmembrane.optim.closed_form import invariant_blocks, invariant_derivatives, invariants
+    from torchmembrane.optim.hessian import block_hessians
+
+    mem = band_membrane()
+    basis = mem.basis
+    with torch.no_grad():
+        full = torch.stack(mem._with_affine(mem.derivatives(), basis.params[:, 0]))  # (6, N, 3)
+    s, w = basis.params, basis.param_weights
+    inside = term.support(s)
+    assert 0 < int(inside.sum()) < s.shape[0]
+
+    def through_geometry(d):
+        return term(geometry_from_derivatives(d, s, w))
+
+    q = invariants(full)
+    value = (w * inside * term.invariant_density(q)).sum()
+    assert torch.allclose(value, through_geometry(full), rtol=1e-13, atol=0)
+    mask = inside.to(full.dtype)
+    first, second = invariant_derivatives(lambda q: mask * term.invariant_density(q), q)
+    mine = invariant_blocks(full, w, first, second)
+    reference = block_hessians(through_geometry, full)
+    assert float(reference[inside].abs().max()) > 0 and float(mine[~inside].abs().max()) == 0
+    assert torch.allclose(mine, reference, rtol=0, atol=1e-11 * float(reference.abs().max()))
+
+
 def test_the_symmetry_term_passes_gradcheck_on_its_line():
     term = EdgeSymmetry(10.0, 60.0)
     assert gradcheck_energy(band_membrane(), lambda m: term(EnergyInputs(geometry=None, extra={term.key: m.line(60.0)})))

@@ -25,7 +25,7 @@ import torch
 from torch import nn
 
 from .. import _checks
-from ..geometry.surface import Geometry
+from ..geometry.surface import Geometry, _safe_sqrt
 from .base import EnergyInputs, geometry_of, integrate
 
 
@@ -42,6 +42,23 @@ def normal_curvature_s2(r2: torch.Tensor, r22: torch.Tensor, normals: torch.Tens
 def curvature_deviation_density(curvature: torch.Tensor, kappa_bar: float) -> torch.Tensor:
     """(kappa - kappa_bar)^2 (N,), 1/nm^2."""
     return (curvature - kappa_bar) ** 2
+
+
+def _jacobian_and_second_form(q: torch.Tensor):
+    """J (N,) and b_11, b_12, b_22 (each (N,)) from the invariants q = (E, F, G, T_11, T_12, T_22) (N, 6)."""
+    jac = torch.sqrt(q[:, 0] * q[:, 2] - q[:, 1] ** 2)
+    return jac, q[:, 3] / jac, q[:, 4] / jac, q[:, 5] / jac
+
+
+def larger_principal_curvature(q: torch.Tensor) -> torch.Tensor:
+    """k2 = H + sqrt(H^2 - K) (N,) from the invariants q (N, 6), as geometry_from_derivatives computes it.
+
+    H = -(G b_11 - 2 F b_12 + E b_22) / (2 J^2), K = (b_11 b_22 - b_12^2) / J^2, b_v = T_v / J.
+    """
+    jac, b11, b12, b22 = _jacobian_and_second_form(q)
+    mean = -(q[:, 2] * b11 - 2 * q[:, 1] * b12 + q[:, 0] * b22) / (2 * jac**2)
+    gauss = (b11 * b22 - b12**2) / jac**2
+    return mean + _safe_sqrt(mean**2 - gauss)
 
 
 def symmetry_density(r11: torch.Tensor, normals: torch.Tensor) -> torch.Tensor:
@@ -85,6 +102,10 @@ class _Band(nn.Module):
     def density(self, geometry: Geometry) -> torch.Tensor:
         raise NotImplementedError
 
+    # A subclass may add invariant_density(q) (N,): its integrand per unit parameter area, mu f J, as
+    # a function of the invariants q = (E, F, G, T_11, T_12, T_22) (N, 6) (optim.closed_form.invariants).
+    # The exact Hessian then takes its blocks in closed form (optim.closed_form.invariant_blocks).
+
     def forward(self, inputs: Geometry | EnergyInputs) -> torch.Tensor:
         geometry = geometry_of(inputs)
         return self.mu * integrate(self.density(geometry), self.band_weights(geometry))
@@ -106,6 +127,9 @@ class Inextensibility(_Band):
     def density(self, geometry: Geometry) -> torch.Tensor:
         return inextensibility_density(geometry.r2)
 
+    def invariant_density(self, q: torch.Tensor) -> torch.Tensor:
+        return self.mu * (q[:, 2] - 1.0) ** 2 * _jacobian_and_second_form(q)[0]  # |r_2|^2 = G
+
 
 class EdgeBending(_Band):
     """P_le,bend = mu_le,bend int_L (kappa_2 - kappa_bar)^2 d sigma; mu_le,bend in pN nm."""
@@ -116,6 +140,10 @@ class EdgeBending(_Band):
         return curvature_deviation_density(normal_curvature_s2(geometry.r2, geometry.r22, geometry.normals),
                                            self.kappa_bar)
 
+    def invariant_density(self, q: torch.Tensor) -> torch.Tensor:
+        jac, _, _, b22 = _jacobian_and_second_form(q)
+        return self.mu * curvature_deviation_density(-b22 / q[:, 2], self.kappa_bar) * jac  # kappa_2 = -b_22 / G
+
 
 class EdgeCurvature(_Band):
     """P_curv = mu_curv int_L (k_max - kappa_bar)^2 d sigma, k_max the larger principal curvature; pN nm."""
@@ -124,6 +152,10 @@ class EdgeCurvature(_Band):
 
     def density(self, geometry: Geometry) -> torch.Tensor:
         return curvature_deviation_density(geometry.k2, self.kappa_bar)  # k1 <= k2: k2 is the larger
+
+    def invariant_density(self, q: torch.Tensor) -> torch.Tensor:
+        jac = _jacobian_and_second_form(q)[0]
+        return self.mu * curvature_deviation_density(larger_principal_curvature(q), self.kappa_bar) * jac
 
 
 def line_key(centre: float) -> str:

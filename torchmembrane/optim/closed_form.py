@@ -219,5 +219,71 @@ def scalar_derivatives(g, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return first.detach(), second.detach()
 
 
-__all__ = ["area_element_blocks", "bending_blocks", "metric_blocks", "metric_derivatives", "scalar_derivatives",
-           "surface_blocks"]
+def invariants(derivs: torch.Tensor) -> torch.Tensor:
+    """(N, 6) the invariants q = (E, F, G, T_11, T_12, T_22) of D (6, N, 3) at each point.
+
+    E, F, G the first fundamental form, T_v = (r_1 x r_2) . v = J b_v for v = r_11, r_12, r_22
+    (b the second fundamental form, J = |r_1 x r_2|).  A density of the surface alone (not of r
+    itself, nor of a direction in space) is a function of these six numbers.
+    """
+    a, b = derivs[A], derivs[B]
+    cross = torch.linalg.cross(a, b, dim=-1)
+    return torch.stack([(a * a).sum(-1), (a * b).sum(-1), (b * b).sum(-1)]
+                       + [(cross * derivs[slot]).sum(-1) for slot in (P, Q, S)], dim=-1)
+
+
+def invariant_derivatives(h, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """First (N, 6) and second (N, 6, 6) derivatives of a density h(q) (N,) of the invariants q (N, 6).
+
+    By autograd on the six numbers: one backward pass and six batched Hessian-vector products
+    through h alone, not through the geometry.
+    """
+    q = q.detach().clone().requires_grad_(True)
+    with torch.enable_grad():
+        (first,) = torch.autograd.grad(h(q).sum(), q, create_graph=True)
+        if not first.requires_grad:  # h is linear in q
+            return first.detach(), q.new_zeros(q.shape + (6,))
+        probes = torch.eye(6, dtype=q.dtype, device=q.device)[:, None, :].expand(6, q.shape[0], 6)
+        (second,) = torch.autograd.grad(first, q, probes, is_grads_batched=True)
+    second = second.permute(1, 2, 0)  # (N, row, probe)
+    return first.detach(), (0.5 * (second + second.transpose(1, 2))).detach()
+
+
+def invariant_blocks(derivs: torch.Tensor, weights: torch.Tensor, first: torch.Tensor,
+                     second: torch.Tensor) -> torch.Tensor:
+    """(N, 18, 18) Hessians in D of h(q) w, a density of the invariants q = (E, F, G, T_11, T_12, T_22).
+
+    With h_a = dh/dq_a (``first``, (N, 6)) and h_ab (``second``, (N, 6, 6)):
+
+        grad^2 (h w) = w [sum_ab h_ab gq_a gq_b^T + sum_a h_a Hq_a],
+
+    gE, gF, gG, H_E, H_F, H_G as in :func:`metric_blocks`; gT_v = (r_2 x v, v x r_1, r_1 x r_2)
+    in (r_1, r_2, v), and HT_v the Levi-Civita blocks eps_ijk v_k at (r_1, r_2), eps_ijk r_2j at
+    (r_1, v), eps_ijk r_1i at (r_2, v).
+    """
+    a, b = derivs[A], derivs[B]
+    eps3 = _levi_civita(a)
+    blocks = _Blocks(derivs, 6)  # columns: gE, gF, gG, gT_11, gT_12, gT_22
+    w = blocks.w
+    w[:, A, :, 0], w[:, A, :, 1], w[:, B, :, 1], w[:, B, :, 2] = 2 * a, b, a, 2 * b
+    cross = torch.linalg.cross(a, b, dim=-1)
+    c = weights[:, None] * first  # (N, 6)
+    w_sum = torch.zeros_like(a)
+    for k, slot in enumerate((P, Q, S)):
+        v = derivs[slot]
+        w[:, A, :, 3 + k] = torch.linalg.cross(b, v, dim=-1)
+        w[:, B, :, 3 + k] = torch.linalg.cross(v, a, dim=-1)
+        w[:, slot, :, 3 + k] = cross
+        w_sum = w_sum + c[:, 3 + k, None] * v
+        blocks.block(A, slot, c[:, 3 + k, None, None] * torch.einsum("ijk,nj->nik", eps3, b))
+        blocks.block(B, slot, c[:, 3 + k, None, None] * torch.einsum("ijk,ni->njk", eps3, a))
+    blocks.block(A, B, torch.einsum("ijk,nk->nij", eps3, w_sum))
+    blocks.c += weights[:, None, None] * second
+    blocks.identity(A, A, 2 * c[:, 0])
+    blocks.identity(A, B, c[:, 1])
+    blocks.identity(B, B, 2 * c[:, 2])
+    return blocks.result()
+
+
+__all__ = ["area_element_blocks", "bending_blocks", "invariant_blocks", "invariant_derivatives", "invariants",
+           "metric_blocks", "metric_derivatives", "scalar_derivatives", "surface_blocks"]

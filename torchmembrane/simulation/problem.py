@@ -36,7 +36,7 @@ from ..geometry.basis import PointBasis
 from ..geometry.surface import Geometry, geometry_from_derivatives
 from ..membrane import Membrane
 from ..obstacles import Obstacles
-from ..optim.closed_form import surface_blocks
+from ..optim.closed_form import invariant_blocks, invariant_derivatives, invariants, surface_blocks
 from ..optim.hessian import block_hessians, element_points, mode_coupling, point_hessian, reduce_matrix
 from ..optim.preconditioner import HessianApproximation, local_hessian
 
@@ -327,7 +327,8 @@ class QuasistaticProblem(nn.Module):
             # pass; autograd blocks for the rest.  Computed in element order (optim.hessian.element_points).
             bending = [t for t in self._local if hasattr(t, "bending_modulus")]
             of_jac = [t for t in self._local + densities if hasattr(t, "area_element_derivatives")]
-            traced = [t for t in self._local if t not in bending and t not in of_jac]
+            of_q = [t for t in self._local if hasattr(t, "invariant_density") and t not in bending + of_jac]
+            traced = [t for t in self._local if t not in bending and t not in of_jac and t not in of_q]
             traced_densities = [f for f in densities if f not in of_jac]
             order, phi, index = element_points(basis)
             slope = curvature = None
@@ -339,6 +340,8 @@ class QuasistaticProblem(nn.Module):
             if bending or of_jac:
                 blocks = surface_blocks(full[:, order], basis.param_weights[order],
                                         sum(t.bending_modulus for t in bending), slope, curvature)
+            if of_q:
+                blocks = blocks + self._invariant_blocks(of_q, full, order)
             if traced or traced_densities:
                 blocks = blocks + self._traced_blocks(traced, traced_densities, derivs, order)
             reduced.append(point_hessian(blocks, phi, index, directions, group=basis.points_per_triangle))
@@ -378,6 +381,37 @@ class QuasistaticProblem(nn.Module):
         border = products if reduction is None else np.asarray(scipy.sparse.csc_matrix(reduction).T @ products)
         like = dict(dtype=modes.dtype, device=modes.device)
         return (torch.as_tensor(border, **like).reshape(n, -1), torch.as_tensor(fields.T @ products, **like))
+
+    def _invariant_blocks(self, terms: list, full: torch.Tensor, order: torch.Tensor) -> torch.Tensor:
+        """Closed-form blocks (N, 18, 18) in element order of the terms with an ``invariant_density``.
+
+        Each such term is sum_i w_i h(q_i) over its support (all points without ``support``), h a
+        function of the invariants q = (E, F, G, T_11, T_12, T_22) (optim.closed_form.invariants):
+        the blocks are w [sum_ab h_ab gq_a gq_b^T + sum_a h_a Hq_a] (optim.closed_form.invariant_blocks),
+        with h's derivatives by autograd on the six numbers, at the union of the supports only.
+        ``full`` (6, N, 3) is D with the affine part in point order, ``order`` (N,) the element order.
+        """
+        basis = self.membrane.basis
+        params, weights = basis.params[order], basis.param_weights[order]
+        inside = torch.ones_like(params[:, 0], dtype=torch.bool)
+        if all(hasattr(t, "support") for t in terms):
+            inside = torch.zeros_like(inside)
+            for t in terms:
+                inside = inside | t.support(params)
+        rows = torch.nonzero(inside).reshape(-1)
+        blocks = full.new_zeros(params.shape[0], 18, 18)
+        if not rows.numel():
+            return blocks
+        s = params[rows]
+        masks = [t.support(s).to(full.dtype) if hasattr(t, "support") else None for t in terms]
+
+        def density(q):  # (K,) the terms' integrand per unit parameter area at the rows
+            return sum(t.invariant_density(q) if m is None else m * t.invariant_density(q) for t, m in zip(terms, masks))
+
+        d = full[:, order[rows]]
+        first, second = invariant_derivatives(density, invariants(d))
+        blocks[rows] = invariant_blocks(d, weights[rows], first, second)
+        return blocks
 
     def _traced_blocks(self, traced: list, densities: list, derivs: torch.Tensor,
                        order: torch.Tensor) -> torch.Tensor:

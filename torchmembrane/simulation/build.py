@@ -21,6 +21,7 @@ from ..membrane import Membrane
 from ..obstacles import Obstacles
 from ..process import Process
 from .problem import QuasistaticProblem
+from .predictor import TranslationPredictor
 from .processes import ObstacleMotion, PrescribedMotion, Reparametrize
 from .remesh import Reparametrizer
 from .scene import Scene
@@ -172,6 +173,8 @@ def build(scene: Scene, device: torch.device | str | None = None, points_per_cel
             processes.append(GrowthProcess(filament_process, growth.term))
     for effect in effects:
         processes += effect.processes()
+    if s.translate is not None and s.predict_translation:
+        processes.append(TranslationPredictor(s.translate, points_per_cell))
     names = [p.name for p in processes]
     if len(set(names)) != len(names):
         raise ValueError(f"two processes share a name: {names}")

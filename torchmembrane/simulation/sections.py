@@ -285,6 +285,10 @@ class SolverConfig(Config):
         "with translate: a rigid rotation of the whole membrane about this axis through the centroid of its "
         "control points is one more unknown, so that the rear plane can turn with the filaments (eq. 9); unset: "
         "none"))
+    predict_translation: Flag = Field(True, description=(
+        "with translate: before each solve, move the membrane rigidly along that direction by the last step's "
+        "velocity times dt (simulation.predictor), so that the solve starts near its advance; no effect "
+        "without translate"))
     reparametrize: Flag = Field(False, description="before every time step, move the parametrization towards "
                                                    "the initial one, keeping the shape")
     reparametrize_target: choice(*REPARAMETRIZE_TARGETS) = Field("metric", description=(

@@ -165,24 +165,38 @@ def summarize(runs: list[dict], references: dict[str, str] | None = None) -> lis
     return out
 
 
-def recommend(rows: list[dict]) -> list[str]:
-    """Per sweep: the cheapest setting whose thickness is within two standard errors of the reference's and
-    whose orientation histogram is within the reference's own seed-to-seed spread."""
+#: accuracy targets of the recommendation: relative error of the thickness at the end against the reference
+TARGETS = (0.10, 0.05, 0.02)
+
+
+def meets(row: dict, target: float) -> bool:
+    """Whether a setting's thickness is within ``target`` of its reference's with 95 % confidence, and its
+    orientation histogram within the reference's own seed-to-seed spread: (|diff| + 2 se) / reference <=
+    target and TV <= the floor.  The reference meets every target (against itself)."""
+    if row["reference"]:
+        return True
+    reference = row["thickness_mean"] - row["thickness_diff"]
+    bound = (abs(row["thickness_diff"]) + 2 * row["thickness_se"]) / reference
+    return bool(bound <= target and row["orientation_tv"] <= row["orientation_floor"])
+
+
+def recommend(rows: list[dict], targets=TARGETS) -> list[str]:
+    """Per sweep and accuracy target (:data:`TARGETS`), the cheapest setting that :func:`meets` it."""
     lines = []
     for sweep, group in itertools.groupby(rows, key=lambda r: r["sweep"]):
         group = list(group)
         if not any(r["reference"] for r in group):
             lines.append(f"- **{sweep}**: none yet; the reference has not finished.")
             continue
-        fits = [r for r in group if r["reference"] or (abs(r["thickness_diff"]) <= 2 * r["thickness_se"]
-                                                      and r["orientation_tv"] <= r["orientation_floor"])]
-        best = min(fits, key=lambda r: r["wall_time"])
-        lines.append(f"- **{sweep}**: {best['setting']} ({best['wall_time']:.0f} s a run): "
-                     + ("the reference itself; every coarser setting is resolved apart from it."
-                        if best["reference"] else
-                        f"thickness {best['thickness_diff']:+.1f} nm from the reference (standard error "
-                        f"{best['thickness_se']:.1f} nm), orientation distance {best['orientation_tv']:.3f} against "
-                        f"the seeds' own {best['orientation_floor']:.3f}."))
+        for target in targets:
+            best = min((r for r in group if meets(r, target)), key=lambda r: r["wall_time"])
+            lines.append(f"- **{sweep}, thickness within {target:.0%}**: {best['setting']} "
+                         f"({best['wall_time']:.0f} s a run): "
+                         + ("the reference itself; no cheaper setting is shown to be that close to it."
+                            if best["reference"] else
+                            f"{best['thickness_diff']:+.1f} nm from the reference (standard error "
+                            f"{best['thickness_se']:.1f} nm, {best['thickness_error']:.1%}), orientation distance "
+                            f"{best['orientation_tv']:.3f} against the seeds' own {best['orientation_floor']:.3f}."))
     return lines
 
 

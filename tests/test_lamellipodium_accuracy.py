@@ -42,10 +42,13 @@ def test_a_setting_is_compared_with_its_sweeps_finest_by_mean_standard_error_and
     assert coarse["orientation_tv"] == pytest.approx(study.total_variation([6, 2], [4, 4]))
     assert fine["orientation_floor"] == pytest.approx(study.total_variation([1, 3], [3, 1]))
     assert coarse["unconverged"] == 2 and coarse["steps"] == 20
-    # 11 nm apart against a standard error of 2.2 nm: resolved, so the reference is the recommendation
-    assert "the reference itself" in study.recommend([coarse, fine])[0]
-    near = dict(coarse, thickness_diff=1.0, orientation_tv=0.1)
-    assert "coarse" in study.recommend([near, fine])[0]
+    # 11 nm apart, standard error 2.2 nm: (11 + 4.5) / 161 = 9.6 %, within 10 % but not 5 %
+    ten, five, two = study.recommend([coarse, fine])
+    assert "within 10%**: coarse" in ten and "+11.0 nm" in ten
+    assert "within 5%**: fine" in five and "the reference itself" in five and "within 2%**: fine" in two
+    near = dict(coarse, thickness_diff=1.0)  # (1 + 4.5) / 161 = 3.4 %, but the histogram is 0.25 off (floor 0.5)
+    assert [("coarse" in line) for line in study.recommend([near, fine])] == [True, True, False]
+    assert not study.meets(dict(near, orientation_tv=0.6), 0.10)  # beyond the seeds' own spread
 
 
 def test_each_sweep_has_three_settings_with_the_scenes_own_in_both():

@@ -39,3 +39,40 @@ def test_a_forceless_contact_moving_leaves_the_fixed_point_test_and_a_loaded_one
     problem.obstacles.move_to(torch.stack([points[0] + shift, points[1] + shift]))  # now the pushed one
     moved = problem.freeze()
     assert abs(moved - float(torch.linalg.vector_norm(shift[:2]))) < 1e-6  # a flat sheet: s moves with x, y
+
+
+def test_after_a_freeze_the_gradient_is_that_of_the_energy_with_the_true_distances():
+    """The envelope theorem behind fixed_point_test = "gradient": the energy reads a contact only through
+    its distance, stationary in the contact point, so at fresh contacts the frozen-contact gradient is the
+    gradient of E(X) with every contact re-projected.  Checked by central differences of that E on a bumpy
+    sheet with two pushed obstacles and a stretched tether."""
+    from torchmembrane.testing import perturbed_membrane
+
+    mem = perturbed_membrane(6, 6, x_max=100.0, L2=100.0, amplitude=4.0, seed=5)
+    with torch.no_grad():
+        geo = mem.evaluate(torch.tensor([[30.0, 40.0], [70.0, 60.0], [50.0, 25.0]], dtype=torch.float64))
+    points = geo.points + torch.tensor([0.8, 1.5, -3.0], dtype=torch.float64)[:, None] * geo.normals
+    points = points + torch.tensor([[1.0, -0.5, 0.0], [0.0, 0.7, 0.0], [0.3, 0.2, 0.0]], dtype=torch.float64)
+    obstacles = Obstacles(points, torch.tensor([False, False, True]))
+    effects = {"bending": {"mu_bend": 82.0}, "push": {"mu_push": 1.0}, "tether": {"mu_tether": 1.0, "f_max": 20.0}}
+    problem = QuasistaticProblem.of(mem, effects, obstacles)
+    problem.freeze()
+    d = problem.distances()
+    assert d[0] < 0 and d[1] < 0 and 0 < d[2] < 20.0  # both pushes and the tether carry a force
+    x0 = mem.control_points.detach().clone()
+    mem.zero_grad()
+    problem()[0].backward()
+    gradient = mem.control_points.grad.detach().clone()
+    direction = torch.randn(x0.shape, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+
+    def true_energy(t: float) -> float:  # E with the contacts re-projected at X0 + t v
+        with torch.no_grad():
+            mem.control_points.copy_(x0 + t * direction)
+        problem.freeze()
+        with torch.no_grad():
+            return float(problem()[0])
+
+    h = 1e-4
+    central = (true_energy(h) - true_energy(-h)) / (2 * h)
+    frozen = float((gradient * direction).sum())
+    assert abs(central - frozen) <= 1e-6 * abs(frozen), (central, frozen)

@@ -246,6 +246,7 @@ class SolverConfig(Config):
         history: quasi-Newton memory.
         max_outer: fixed-point (outer) iterations.
         fixed_point_tol: largest move (nm) of a contact point at convergence.
+        fixed_point_test: "moves" (|g| and the contact moves) or "gradient" (|g| after a freeze alone).
         fixed_point_rel: the same as a fraction of the smaller grid spacing min(h1, h2), which
             then replaces ``fixed_point_tol``: a tolerance that scales with the scene.
         coordinates: the unknowns, "control_points" (free xyz, the paper's) or "normal"
@@ -271,6 +272,11 @@ class SolverConfig(Config):
                                              "re-projects the contact points, then minimizes")
     fixed_point_tol: Positive = Field(1e-3, description="converged when no contact point moved more than "
                                                         "this, nm")
+    fixed_point_test: choice("moves", "gradient") = Field("moves", description=(
+        '"moves": converged when |g| is below the tolerance and no contact that carries a force moved more than '
+        'fixed_point_tol since the last freeze; "gradient": when |g| is below it right after a freeze, whatever '
+        "the contacts did: at fresh contacts and a fresh frozen shape |g| is the fixed point's own residual "
+        "(simulation.solver, docs/model.md)"))
     fixed_point_rel: Optional[Positive] = Field(None, description=(
         "the contact-move tolerance as a fraction of the smaller grid spacing min(h1, h2) instead of "
         "fixed_point_tol, so that it scales with the scene (unset: fixed_point_tol, in nm)"))

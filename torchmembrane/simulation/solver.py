@@ -15,6 +15,14 @@ scene's force scale (the inner solve stops at half of it) and no contact point t
 carries a force moved more than :func:`fixed_point_tolerance` (``fixed_point_tol`` nm, or
 ``fixed_point_rel`` of the grid spacing; QuasistaticProblem.freeze).
 
+``config.fixed_point_test = "gradient"`` drops the second condition.  Right after a freeze the
+contacts are the closest points of the current shape and M* is the current shape, so the
+gradient there is the residual of the fixed point itself: the energy reads a contact only
+through its distance d_i, which is stationary in the contact point s_i (the closest point), so
+by the envelope theorem the gradient at the frozen s_i is that of the energy with the true
+distances (tested in tests/test_fixed_point.py).  A contact that still moves, but whose move
+no longer changes the forces beyond the tolerance, then does not hold the solve back.
+
 The optimizer is any closure-based torch optimizer over the unknowns' parameter:
 ``torch.optim.LBFGS`` works through the same calls (without a preconditioner).
 
@@ -176,7 +184,7 @@ def solve(problem: QuasistaticProblem, optimizer, config: SolverConfig, coordina
             bad = [name for name, value in parts.items() if not math.isfinite(float(value))]
             raise FloatingPointError("the energy or its gradient is not finite at the start of an outer iteration"
                                      + (f" (terms: {', '.join(bad)})" if bad else ""))
-        if grad <= tol and moved <= fixed_tol:
+        if grad <= tol and (moved <= fixed_tol or config.fixed_point_test == "gradient"):
             out.converged, out.reason = True, f"|g| = {grad:.2e} <= {tol:.2e} pN, contacts moved {moved:.1e} nm"
             return out
         if outer == config.max_outer:

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 import torchmembrane as tm
-from torchmembrane.distance import nearest_grid_point, reference_signed_distance, search_grid
+from torchmembrane.distance import nearest_grid_point, project, reference_signed_distance, search_grid
 from torchmembrane.testing import gradcheck_energy, perturbed_membrane
 
 X_MAX = 100.0
@@ -208,3 +208,27 @@ def test_bad_distance_input_names_the_argument():
         mem.signed_distance(good, search_q=0)
     with pytest.raises(TypeError, match="geometry must be a Geometry"):
         mem.signed_distance(good, geometry=good)
+
+
+def test_ends_that_stall_on_rounding_leave_the_projection_without_holding_the_others():
+    """Obstacles 0.03 nm off a surface at y ~ 5000 nm (where a lamellipodium has moved): f = |r - F|^2 / 2 is
+    about 5e-4 nm^2, its rounding exceeds what the halvings accept, and a few points cannot shrink their last
+    (1e-8-cell) step.  They leave the iteration; the others converge as before, and every point ends at its
+    closest point.  Before, one such point made every point take all 12 steps with 8 halvings each (90
+    evaluations of the basis here)."""
+    mem = perturbed_membrane(7, 9, x_max=500.0, L2=800.0, amplitude=20.0, seed=1)
+    with torch.no_grad():
+        mem.control_points[..., 1] += 5000.0
+    g = torch.Generator().manual_seed(0)
+    s0 = torch.rand(200, 2, generator=g, dtype=torch.float64) * torch.tensor([500.0, 700.0]) + torch.tensor([0.0, 50.0])
+    with torch.no_grad():
+        geo = mem.evaluate(s0)
+        points = geo.points + 0.03 * geo.normals
+    start = s0 + torch.randn(200, 2, generator=g, dtype=torch.float64) * 3.0
+    calls = []
+    at = mem.basis.at
+    mem.basis.at = lambda s: calls.append(len(s)) or at(s)  # count the evaluations, each of the points still going
+    s = project(mem, points, start)
+    assert float((s - s0).abs().max()) < 1e-6  # every point at its closest point
+    assert len(calls) < 60, len(calls)
+    assert min(calls) < 200  # the later evaluations are of the points still iterating only

@@ -80,6 +80,24 @@ def symmetric_dirichlet_density(g: torch.Tensor, g0: torch.Tensor) -> torch.Tens
             + torch.linalg.solve(g, g0).diagonal(dim1=-2, dim2=-1).sum(-1) - 4.0)
 
 
+def _log_area_ratio_and_trace(g: torch.Tensor, g0: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """ln J = ln sqrt(det g / det g0) and tr(g0^-1 g), each (N,), for metrics g, g0 (N, 2, 2)."""
+    log_j = 0.5 * (torch.logdet(g) - torch.logdet(g0))
+    return log_j, torch.linalg.solve(g0, g).diagonal(dim1=-2, dim2=-1).sum(-1)
+
+
+def conformal_distortion_density(g: torch.Tensor, g0: torch.Tensor) -> torch.Tensor:
+    """tr(g0^-1 g) / J - 2 (N,) >= 0 with J = sqrt(det g / det g0); zero iff g = c g0 for some c > 0.
+
+    With l1, l2 the eigenvalues of g0^-1 g this is (l1 + l2)/sqrt(l1 l2) - 2, the conformal
+    distortion of the map from the reference parametrization (the shear term of
+    :func:`area_shear_density`): it penalizes shear and anisotropic stretch, but not a change of
+    area alone, and grows without bound as det g -> 0 at a fixed trace.
+    """
+    log_j, trace = _log_area_ratio_and_trace(g, g0)
+    return trace * torch.exp(-log_j) - 2.0
+
+
 def area_shear_density(g: torch.Tensor, g0: torch.Tensor, log_mean: float | torch.Tensor,
                        shear: float) -> torch.Tensor:
     """(ln J - ln J_mean)^2 + shear (tr(g0^-1 g) / J - 2) (N,) >= 0, with J = sqrt(det g / det g0).
@@ -87,17 +105,48 @@ def area_shear_density(g: torch.Tensor, g0: torch.Tensor, log_mean: float | torc
     J is the local area ratio sqrt(a)/sqrt(a0) and ``log_mean`` is ln J_mean, usually
     ln(A/A0) of the whole shape.  With l1, l2 the eigenvalues of g0^-1 g, the second term
     is (l1 + l2)/sqrt(l1 l2) - 2, the conformal distortion (zero iff the map is a
-    similarity).  Both terms vanish for a map that scales every element by the same
-    J_mean, so the density does not resist the uniform growth of a membrane that draws
-    area from a reservoir; the first spreads area evenly, the second (small) fixes the
-    shear it leaves free.  Both grow without bound as det g -> 0.
+    similarity; :func:`conformal_distortion_density`).  Both terms vanish for a map that scales
+    every element by the same J_mean, so the density does not resist the uniform growth of a
+    membrane that draws area from a reservoir; the first spreads area evenly, the second (small)
+    fixes the shear it leaves free.  Both grow without bound as det g -> 0.
     """
-    log_j = 0.5 * (torch.logdet(g) - torch.logdet(g0))
-    trace = torch.linalg.solve(g0, g).diagonal(dim1=-2, dim2=-1).sum(-1)
+    log_j, trace = _log_area_ratio_and_trace(g, g0)
     return (log_j - log_mean) ** 2 + shear * (trace * torch.exp(-log_j) - 2.0)
 
 
-class MeshRegularity(nn.Module):
+class _ReferenceMetricTerm(nn.Module):
+    """Base of the gauge terms mu/2 int f(g, g0) d sigma_0 towards the initial metric g0.
+
+    A subclass names its weight (an attribute, so that the implicit gradient can bind it as
+    ``term.attribute``), returns it from :attr:`weight` and gives the density f (:meth:`density`).
+
+    Args:
+        reference: the Geometry whose metric is g0 (usually the initial shape).
+    """
+
+    requires = frozenset()
+
+    def __init__(self, reference: Geometry):
+        super().__init__()
+        self.register_buffer("ref_metric", reference.metric.detach().clone())
+        self.register_buffer("ref_weights", reference.weights.detach().clone())
+
+    @property
+    def weight(self):
+        raise NotImplementedError
+
+    def density(self, g: torch.Tensor, g0: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def forward(self, inputs: Geometry | EnergyInputs) -> torch.Tensor:
+        geometry = geometry_of(inputs)
+        if self.ref_metric.shape[0] != geometry.points.shape[0]:
+            raise ValueError(f"{type(self).__name__} has a reference of {self.ref_metric.shape[0]} points but the "
+                             f"geometry has {geometry.points.shape[0]}")
+        return 0.5 * self.weight * integrate(self.density(geometry.metric, self.ref_metric), self.ref_weights)
+
+
+class MeshRegularity(_ReferenceMetricTerm):
     """E_mesh = mu_mesh/2 int [tr(g0^-1 g) + tr(g^-1 g0) - 4] d sigma_0: keeps the parametrization regular.
 
     A gauge fixing like :class:`TangentialFriction`, but elastic with respect to the
@@ -112,40 +161,22 @@ class MeshRegularity(nn.Module):
         reference: the Geometry whose metric is g0 (usually the initial shape).
     """
 
-    requires = frozenset()
-
     def __init__(self, mu_mesh: float, reference: Geometry):
-        super().__init__()
+        super().__init__(reference)
         self.mu_mesh = _checks.positive("mu_mesh", mu_mesh)
-        self.register_buffer("ref_metric", reference.metric.detach().clone())
-        self.register_buffer("ref_weights", reference.weights.detach().clone())
 
-    def forward(self, inputs: Geometry | EnergyInputs) -> torch.Tensor:
-        geometry = geometry_of(inputs)
-        if self.ref_metric.shape[0] != geometry.points.shape[0]:
-            raise ValueError(f"MeshRegularity has a reference of {self.ref_metric.shape[0]} points but the geometry "
-                             f"has {geometry.points.shape[0]}")
-        density = symmetric_dirichlet_density(geometry.metric, self.ref_metric)
-        return 0.5 * self.mu_mesh * integrate(density, self.ref_weights)
+    @property
+    def weight(self):
+        return self.mu_mesh
+
+    def density(self, g: torch.Tensor, g0: torch.Tensor) -> torch.Tensor:
+        return symmetric_dirichlet_density(g, g0)
 
     def extra_repr(self) -> str:
         return f"mu_mesh={self.mu_mesh}"
 
 
-def conformal_distortion_density(g: torch.Tensor, g0: torch.Tensor) -> torch.Tensor:
-    """tr(g0^-1 g) / J - 2 (N,) >= 0 with J = sqrt(det g / det g0); zero iff g = c g0 for some c > 0.
-
-    With l1, l2 the eigenvalues of g0^-1 g this is (l1 + l2)/sqrt(l1 l2) - 2, the conformal
-    distortion of the map from the reference parametrization (the shear term of
-    :func:`area_shear_density`): it penalizes shear and anisotropic stretch, but not a change of
-    area alone, and grows without bound as det g -> 0 at a fixed trace.
-    """
-    log_j = 0.5 * (torch.logdet(g) - torch.logdet(g0))
-    trace = torch.linalg.solve(g0, g).diagonal(dim1=-2, dim2=-1).sum(-1)
-    return trace * torch.exp(-log_j) - 2.0
-
-
-class ConformalRegularity(nn.Module):
+class ConformalRegularity(_ReferenceMetricTerm):
     """E_conf = mu/2 int [tr(g0^-1 g) / J - 2] d sigma_0: the parametrization kept near a conformal map of g0.
 
     A gauge fixing like :class:`MeshRegularity` (elastic, towards the initial metric g0, so its
@@ -161,21 +192,16 @@ class ConformalRegularity(nn.Module):
         reference: the Geometry whose metric is g0 (usually the initial shape).
     """
 
-    requires = frozenset()
-
     def __init__(self, mu_conformal: float, reference: Geometry):
-        super().__init__()
+        super().__init__(reference)
         self.mu_conformal = _checks.positive("mu_conformal", mu_conformal)
-        self.register_buffer("ref_metric", reference.metric.detach().clone())
-        self.register_buffer("ref_weights", reference.weights.detach().clone())
 
-    def forward(self, inputs: Geometry | EnergyInputs) -> torch.Tensor:
-        geometry = geometry_of(inputs)
-        if self.ref_metric.shape[0] != geometry.points.shape[0]:
-            raise ValueError(f"ConformalRegularity has a reference of {self.ref_metric.shape[0]} points but the "
-                             f"geometry has {geometry.points.shape[0]}")
-        density = conformal_distortion_density(geometry.metric, self.ref_metric)
-        return 0.5 * self.mu_conformal * integrate(density, self.ref_weights)
+    @property
+    def weight(self):
+        return self.mu_conformal
+
+    def density(self, g: torch.Tensor, g0: torch.Tensor) -> torch.Tensor:
+        return conformal_distortion_density(g, g0)
 
     def extra_repr(self) -> str:
         return f"mu_conformal={self.mu_conformal}"

@@ -340,8 +340,11 @@ class QuasistaticProblem(nn.Module):
             if bending or of_jac:
                 blocks = surface_blocks(full[:, order], basis.param_weights[order],
                                         sum(t.bending_modulus for t in bending), slope, curvature)
-            if of_q:
-                blocks = blocks + self._invariant_blocks(of_q, full, order)
+            if of_q:  # closed-form blocks at the terms' supports only, added in place
+                rows, local = self._invariant_blocks(of_q, full, order)
+                if not torch.is_tensor(blocks):
+                    blocks = full.new_zeros(full.shape[1], 18, 18)
+                blocks = blocks.index_add_(0, rows, local)
             if traced or traced_densities:
                 blocks = blocks + self._traced_blocks(traced, traced_densities, derivs, order)
             reduced.append(point_hessian(blocks, phi, index, directions, group=basis.points_per_triangle))
@@ -382,14 +385,16 @@ class QuasistaticProblem(nn.Module):
         like = dict(dtype=modes.dtype, device=modes.device)
         return (torch.as_tensor(border, **like).reshape(n, -1), torch.as_tensor(fields.T @ products, **like))
 
-    def _invariant_blocks(self, terms: list, full: torch.Tensor, order: torch.Tensor) -> torch.Tensor:
-        """Closed-form blocks (N, 18, 18) in element order of the terms with an ``invariant_density``.
+    def _invariant_blocks(self, terms: list, full: torch.Tensor, order: torch.Tensor
+                          ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Closed-form blocks of the terms with an ``invariant_density``: rows (K,) in element order, blocks (K, 18, 18).
 
         Each such term is sum_i w_i h(q_i) over its support (all points without ``support``), h a
         function of the invariants q = (E, F, G, T_11, T_12, T_22) (optim.closed_form.invariants):
         the blocks are w [sum_ab h_ab gq_a gq_b^T + sum_a h_a Hq_a] (optim.closed_form.invariant_blocks),
-        with h's derivatives by autograd on the six numbers, at the union of the supports only.
-        ``full`` (6, N, 3) is D with the affine part in point order, ``order`` (N,) the element order.
+        with h's derivatives by autograd on the six numbers, at the union of the supports only; the
+        blocks elsewhere are zero.  ``full`` (6, N, 3) is D with the affine part in point order, ``order``
+        (N,) the element order.
         """
         basis = self.membrane.basis
         params, weights = basis.params[order], basis.param_weights[order]
@@ -399,9 +404,8 @@ class QuasistaticProblem(nn.Module):
             for t in terms:
                 inside = inside | t.support(params)
         rows = torch.nonzero(inside).reshape(-1)
-        blocks = full.new_zeros(params.shape[0], 18, 18)
         if not rows.numel():
-            return blocks
+            return rows, full.new_zeros(0, 18, 18)
         s = params[rows]
         masks = [t.support(s).to(full.dtype) if hasattr(t, "support") else None for t in terms]
 
@@ -410,8 +414,7 @@ class QuasistaticProblem(nn.Module):
 
         d = full[:, order[rows]]
         first, second = invariant_derivatives(density, invariants(d))
-        blocks[rows] = invariant_blocks(d, weights[rows], first, second)
-        return blocks
+        return rows, invariant_blocks(d, weights[rows], first, second)
 
     def _traced_blocks(self, traced: list, densities: list, derivs: torch.Tensor,
                        order: torch.Tensor) -> torch.Tensor:

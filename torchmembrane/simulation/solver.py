@@ -219,6 +219,7 @@ def solve(problem: QuasistaticProblem, optimizer, config: SolverConfig, coordina
         out.evaluations += inner.evaluations
         out.line_search_steps += inner.line_search_steps
     out.converged = False
+    moves = f" against {fixed_tol:.1e}" if config.fixed_point_test == "moves" else ", not tested"
     out.reason = (f"no convergence in {config.max_outer} outer iterations (|g| = {out.grad_norm:.2e} pN against "
-                  f"{tol:.2e}, contacts moved {moved:.1e} nm against {fixed_tol:.1e})")
+                  f"{tol:.2e}, contacts moved {moved:.1e} nm{moves})")
     return out

@@ -42,7 +42,10 @@ import itertools
 import json
 import math
 import multiprocessing
+import os
 import sys
+import threading
+import time
 import tomllib
 from pathlib import Path
 
@@ -271,7 +274,8 @@ def lamellipodium_study(out: Path, duration: float = 60.0, seeds=(0, 1, 2), jobs
     else:
         context = multiprocessing.get_context("spawn")
         with concurrent.futures.ProcessPoolExecutor(max_workers=jobs, mp_context=context,
-                                                    initializer=_worker_path) as pool:
+                                                    initializer=_worker_init,
+                                                    initargs=(os.getpid(),)) as pool:
             done = dict(zip(tasks, pool.map(run_one, *zip(*tasks.values()))))
     runs = [{**done[(s.slug, k)], "sweep": s.sweep} for s in grid for k in seeds if (s.slug, k) in done]
     seeds_done = {s.label: sum((s.slug, k) in done for k in seeds) for s in grid}
@@ -301,6 +305,29 @@ def study_rows(rows: list[dict]) -> list[dict]:
 
 def _worker_path() -> None:
     sys.path.insert(0, str(HERE))  # the sibling script lamellipodium.py
+
+
+def _worker_init(parent: int) -> None:
+    """A pool worker's start: the sibling script on the path, and a watch on the study's process."""
+    _worker_path()
+    exit_with_parent(parent)
+
+
+def exit_with_parent(parent: int, poll: float = 1.0) -> threading.Thread:
+    """Exit this process (code 1) once ``parent`` is no longer its parent.
+
+    A pool worker outlives a study killed by SIGTERM or SIGKILL: it is re-parented and would take
+    the next queued run.  Leaving at once is safe, as the runs write their checkpoints atomically
+    and the next study resumes them.
+    """
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(poll)
+        os._exit(1)
+
+    thread = threading.Thread(target=watch, name="exit-with-parent", daemon=True)
+    thread.start()
+    return thread
 
 
 def main(argv=None) -> int:

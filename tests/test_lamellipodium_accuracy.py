@@ -111,3 +111,34 @@ def test_report_only_tables_the_finished_runs_of_the_sweeps_whose_reference_is_d
     assert not rows[2]["reference"] and np.isnan(rows[2]["orientation_tv"])
     assert "the reference has not finished" in (tmp_path / "table.md").read_text()
     assert (tmp_path / "accuracy.png").exists() and "13 x 25" in (tmp_path / "table.md").read_text()
+
+
+def _running(pid: int) -> bool:
+    """Whether ``pid`` is alive and not a zombie (Linux /proc)."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+    return state != "Z"
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads process states from /proc")
+def test_a_worker_leaves_when_the_study_that_started_it_is_killed():
+    """The study's pool workers watch their parent: a SIGKILLed study leaves no worker taking the next run."""
+    import signal
+    import time
+
+    worker = (f"import os, sys, time; sys.path.insert(0, {str(ROOT / 'experiments')!r}); "
+              "import lamellipodium_accuracy as s; s.exit_with_parent(os.getppid(), poll=0.1); time.sleep(60)")
+    study_process = (f"import subprocess, sys, time; w = subprocess.Popen([sys.executable, '-c', {worker!r}]); "
+                     "print(w.pid, flush=True); time.sleep(60)")
+    parent = subprocess.Popen([sys.executable, "-c", study_process], stdout=subprocess.PIPE, text=True)
+    child = int(parent.stdout.readline())
+    time.sleep(1.0)
+    assert _running(child)  # alive while its parent is
+    parent.send_signal(signal.SIGKILL)
+    parent.wait()
+    deadline = time.monotonic() + 10.0
+    while _running(child) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not _running(child)

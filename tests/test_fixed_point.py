@@ -1,6 +1,7 @@
 """The fixed point's stopping test: a contact that carries no force does not hold the solve back."""
 from __future__ import annotations
 
+import pytest
 import torch
 
 from torchmembrane.membrane import Membrane
@@ -76,3 +77,43 @@ def test_after_a_freeze_the_gradient_is_that_of_the_energy_with_the_true_distanc
     central = (true_energy(h) - true_energy(-h)) / (2 * h)
     frozen = float((gradient * direction).sum())
     assert abs(central - frozen) <= 1e-6 * abs(frozen), (central, frozen)
+
+
+def _history(points) -> list[torch.Tensor]:
+    """Per freeze, (M, 2) contact parameters from a list of per-freeze lists of (s1, s2)."""
+    return [torch.tensor(p, dtype=torch.float64) for p in points]
+
+
+def test_contacts_jumping_between_two_places_are_a_cycle_and_a_converging_oscillation_is_not():
+    from torchmembrane.simulation.solver import contact_cycle
+
+    loaded = torch.tensor([True, True])
+    # end 1 jumps 25 nm back and forth (as the lamellipodium's ends at the band's edge); end 0 sits still
+    jumping = _history([[[10.0, 50.0], [100.0, 288.0 + 25.0 * (k % 2) + 0.01 * k]] for k in range(5)])
+    period, back, last = contact_cycle(jumping, loaded, x_max=500.0, floor=1e-3)
+    assert period == 2 and back == pytest.approx(0.02) and last == pytest.approx(25.0 - 0.01)
+    # the same moves with contraction r = -0.5 each freeze converge: never within a tenth of the last move
+    converging = _history([[[10.0, 50.0], [100.0, 300.0 + 25.0 * (-0.5) ** k]] for k in range(8)])
+    assert all(contact_cycle(converging[:k], loaded, 500.0, 1e-3) is None for k in range(1, 9))
+    # a contact that carries no force may do what it likes; moves below the floor are converged
+    assert contact_cycle(jumping, torch.tensor([True, False]), 500.0, 1e-3) is None
+    assert contact_cycle(jumping, loaded, 500.0, floor=30.0) is None
+
+
+def test_a_contact_that_crosses_the_seam_and_back_is_measured_across_it():
+    from torchmembrane.simulation.solver import contact_cycle
+
+    # s1 alternates 499.5 <-> 0.5 with x_max 500: 1 nm moves, not 499 nm ones, and it is a cycle of those
+    seam = _history([[[499.5 if k % 2 else 0.5, 40.0]] for k in range(4)])
+    period, back, last = contact_cycle(seam, torch.tensor([True]), 500.0, 1e-3)
+    assert (period, back) == (2, 0.0) and last == pytest.approx(1.0)
+    assert contact_cycle(seam, torch.tensor([True]), 500.0, floor=1.5) is None
+
+
+def test_stop_on_cycle_is_a_solver_option_that_can_be_turned_off():
+    from torchmembrane.simulation.sections import SolverConfig
+
+    assert SolverConfig().stop_on_cycle is True
+    assert SolverConfig(stop_on_cycle=False).stop_on_cycle is False
+    with pytest.raises(ValueError, match="stop_on_cycle"):
+        SolverConfig(stop_on_cycle="sometimes")

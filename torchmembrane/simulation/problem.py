@@ -178,6 +178,11 @@ class QuasistaticProblem(nn.Module):
             moves = torch.where(old_loaded | self._loaded, moves, torch.zeros_like(moves))
         return float(moves.max())
 
+    @property
+    def loaded(self) -> torch.Tensor | None:
+        """(M,) bool: the contacts that carried a force at the last freeze (:meth:`contact_loads`), or None."""
+        return self._loaded
+
     def contact_loads(self) -> torch.Tensor:
         """(M,) bool: the frozen contacts that carry a force, dE/dd_i != 0 (all of them when unsure).
 

@@ -249,6 +249,7 @@ class SolverConfig(Config):
         fixed_point_test: "moves" (|g| and the contact moves) or "gradient" (|g| after a freeze alone).
         fixed_point_rel: the same as a fraction of the smaller grid spacing min(h1, h2), which
             then replaces ``fixed_point_tol``: a tolerance that scales with the scene.
+        stop_on_cycle: stop an unconverged solve as soon as its contacts cycle.
         coordinates: the unknowns, "control_points" (free xyz, the paper's) or "normal"
             (normal displacements of the control points, simulation.coordinates).
         reparametrize: move the parametrization towards the initial one (shape kept)
@@ -280,6 +281,10 @@ class SolverConfig(Config):
     fixed_point_rel: Optional[Positive] = Field(None, description=(
         "the contact-move tolerance as a fraction of the smaller grid spacing min(h1, h2) instead of "
         "fixed_point_tol, so that it scales with the scene (unset: fixed_point_tol, in nm)"))
+    stop_on_cycle: Flag = Field(True, description=(
+        "end the solve, unconverged, when the contacts that carry a force come back within a tenth of their "
+        "last move to where they were 2 to 4 freezes before: the fixed point is cycling, and the remaining "
+        "outer iterations would repeat the cycle (simulation.solver.contact_cycle)"))
     coordinates: choice("control_points", "normal") = Field("control_points", description=(
         'the unknowns: "control_points" (free xyz of the control points, the paper\'s) or "normal" '
         "(normal displacements of the control points)"))

@@ -23,6 +23,13 @@ by the envelope theorem the gradient at the frozen s_i is that of the energy wit
 distances (tested in tests/test_fixed_point.py).  A contact that still moves, but whose move
 no longer changes the forces beyond the tolerance, then does not hold the solve back.
 
+``config.stop_on_cycle`` ends a solve, unconverged, whose contacts cycle (:func:`contact_cycle`, at two
+freezes in a row):
+an end whose closest point jumps between two places on the surface, each pushed away by the
+force put on it, so that the other becomes the closer one.  The frozen-contact fixed point
+has no solution there, and the remaining outer iterations would only repeat the cycle
+(docs/model.md, "Why steps miss their tolerance").
+
 The optimizer is any closure-based torch optimizer over the unknowns' parameter:
 ``torch.optim.LBFGS`` works through the same calls (without a preconditioner).
 
@@ -50,6 +57,12 @@ from .sections import SolverConfig
 # noise (~0.1 pN) into nm-sized moves, and 6.1 nm of drift by t = 2 s with 1e-6; 1e-3 gives 2.7 nm in
 # float32 and leaves float64 where it was (Hausdorff t0-t2 2.152 against 2.158 nm; docs/hard-cases.md)
 NEWTON_SHIFT = 1e-3
+
+# a cycle: the contacts came back within this fraction of their last move to where they were CYCLE_PERIODS
+# freezes before.  A converging oscillation with contraction r comes back within |1 + 1/r| of its move, so
+# this stops only one with |r| > 0.91, which 20 outer iterations would shrink by no more than 0.91^20 = 0.15
+CYCLE_RATIO = 0.1
+CYCLE_PERIODS = (2, 3, 4)
 
 COORDINATES = {"normal": NormalCoordinates, "control_points": ControlPointCoordinates}
 
@@ -152,6 +165,40 @@ def _newton_step(apply, coords, closure, energy: float) -> _Inner:
     return _Inner(ls.ok, 1, ls.evaluations + (0 if ls.ok else 1), ls.evaluations, ls.value)
 
 
+def _wrapped_moves(a: torch.Tensor, b: torch.Tensor, x_max: float) -> torch.Tensor:
+    """(M,) |a - b| of (M, 2) parameter points, the s1 difference taken across the periodic seam."""
+    ds = a - b
+    ds[:, 0] = torch.remainder(ds[:, 0] + x_max / 2, x_max) - x_max / 2
+    return torch.linalg.vector_norm(ds, dim=-1)
+
+
+def contact_cycle(history: list[torch.Tensor], loaded: torch.Tensor, x_max: float, floor: float,
+                  ratio: float = CYCLE_RATIO, periods=CYCLE_PERIODS) -> tuple[int, float, float] | None:
+    """Whether the fixed point's contacts cycle: (period, came back within nm, last move nm) or None.
+
+    Args:
+        history: the (M, 2) contact parameters of this solve's freezes, the newest last.
+        loaded: (M,) bool, the contacts that carry a force (only they are compared).
+        x_max: the period in s1.
+        floor: moves up to this (nm) are converged, not cycling.
+
+    With m_p = max_i |s_i^k - s_i^(k-p)| over the loaded contacts, a cycle is m_1 > floor and
+    m_p <= ratio * m_1 for some p in ``periods``.
+    """
+    if len(history) < 3 or not bool(loaded.any()):
+        return None
+    newest = history[-1][loaded]
+    last = float(_wrapped_moves(newest, history[-2][loaded], x_max).max())
+    if last <= floor:
+        return None
+    for p in periods:
+        if len(history) > p:
+            back = float(_wrapped_moves(newest, history[-1 - p][loaded], x_max).max())
+            if back <= ratio * last:
+                return p, back, last
+    return None
+
+
 def solve(problem: QuasistaticProblem, optimizer, config: SolverConfig, coordinates=None) -> SolveSummary:
     """Fixed-point iteration with inner minimizations (see the module docstring).
 
@@ -173,6 +220,7 @@ def solve(problem: QuasistaticProblem, optimizer, config: SolverConfig, coordina
 
     preconditioned = hasattr(optimizer, "set_preconditioner")
     hessian, inner, moved = None, None, math.inf
+    history, cycling = [], 0  # the contacts at each freeze, for contact_cycle; freezes in a row found cycling
     for outer in range(config.max_outer + 1):
         moved = problem.freeze()
         coords.rebase()
@@ -189,6 +237,18 @@ def solve(problem: QuasistaticProblem, optimizer, config: SolverConfig, coordina
             return out
         if outer == config.max_outer:
             break
+        if config.stop_on_cycle and problem.contact is not None and problem.loaded is not None:
+            history = [h for h in history[-max(CYCLE_PERIODS):] if h.shape == problem.contact.params.shape]
+            history.append(problem.contact.params.clone())
+            cycle = contact_cycle(history, problem.loaded, float(problem.membrane.grid.x_max), fixed_tol)
+            cycling = cycling + 1 if cycle is not None else 0
+            if cycling == 2:  # twice in a row: a single near-return is not yet a cycle
+                period, back, last = cycle
+                out.converged = False
+                out.reason = (f"the contacts cycle with period {period} after {outer} outer iterations: they moved "
+                              f"{last:.1e} nm and came back within {back:.1e} nm of where they were {period} freezes "
+                              f"before (|g| = {grad:.2e} pN against {tol:.2e})")
+                return out
         if config.method == "newton":
             # a new Hessian every step: keeping one while |g| fell (a chord step) took more steps than it
             # saved, on the section 4 scene (docs/model.md)

@@ -2,6 +2,7 @@
 
     python experiments/inverse_tube.py --out DIR [--n 9] [--heights 10 20 30 40] [--noise 0]
                                        [--max-iter 20] [--seed 0] [--unknowns control_points]
+                                       [--profiles every]
 
 The "measurement": the tube scene with free xyz control points (experiments/tube_probe.py,
 ``tube_scene(..., unknowns="control_points")``: a 500 x 500 nm sheet under tension, 24 tethered
@@ -11,14 +12,17 @@ height, the obstacle's prescribed motion raising it to each of ``--heights`` in 
 to 5e-9 of the force scale) at a hidden kappa = 82 pN nm and sigma = 0.02 pN/nm, gives
 
 * the force-height curve F(z_k): the obstacle's force on the membrane in the record of each step, pN;
-* the radius profile R_j at the last height: the mean distance from the axis of the membrane at the
-  levels z_j = f_j z_K (f_j = 0.3 .. 0.8), each a surface integral with a Gaussian window of 3 nm,
-      R_j = int rho K(z - z_j) dA / int K(z - z_j) dA,
-  plus, with ``--noise``, Gaussian noise of that many nm on every R_j.
+* the radius profile R_kj at every height z_k (``--profiles every``, the default; ``last``: at the last
+  height only): the mean distance from the axis of the membrane at the levels z_kj = f_j z_k
+  (f_j = 0.3 .. 0.8), each a surface integral with a Gaussian window of 3 nm,
+      R_kj = int rho K(z - z_kj) dA / int K(z - z_kj) dA,
+  plus, with ``--noise``, Gaussian noise of that many nm on every R_kj.  A pulling experiment films
+  the tube as it rises; the profiles of the lower heights are what pins sigma under noise (the last
+  profile alone leaves it 10 % off at 1 nm of noise, docs/implicit.md).
 
 The fit starts 30 % off (kappa 1.3 kappa_true, sigma 0.7 sigma_true) and minimizes
 
-    L = sum_k (F_k - F_k^m)^2 / (1 pN)^2 + sum_j (R_j - R_j^m)^2 / (1 nm)^2
+    L = sum_k (F_k - F_k^m)^2 / (1 pN)^2 + sum_kj (R_kj - R_kj^m)^2 / (1 nm)^2
 
 over u = 5 (ln kappa, ln sigma) with torch.optim.LBFGS (strong Wolfe), every evaluation a full
 trajectory of solves of the same scene with the same solver and settings (torchmembrane.implicit.
@@ -84,17 +88,21 @@ def scene_of(n: int, heights, unknowns: str) -> Scene:
     return Scene.from_dict(data)
 
 
-def measure(scene: Scene) -> tuple[torch.Tensor, list, torch.Tensor]:
+def measure(scene: Scene) -> tuple[torch.Tensor, list, list]:
     """The ordinary time loop on ``scene`` (at its own kappa and sigma): (forces (K,) pN from the records of the
-    steps after the relaxation, the obstacle positions of each step [(M, 3)], the final control points)."""
+    steps after the relaxation, the obstacle positions of each step [(M, 3)], the control points of each step)."""
     run = build(scene)
-    records = list(simulate(run))[1:]  # the first record is the relaxation at t = 0
+    records, shapes = [], []
+    for rec in simulate(run):
+        records.append(rec)
+        shapes.append(run.membrane.control_points.detach().clone())
+    records, shapes = records[1:], shapes[1:]  # the first record is the relaxation at t = 0
     for rec in records:
         if not rec.converged or rec.events:
             raise RuntimeError(f"the measurement's step {rec.step} did not converge or had events: {rec.reason}")
     forces = torch.tensor([rec.obstacle_forces[0] for rec in records], dtype=torch.float64)
     positions = [torch.tensor(rec.obstacle_positions, dtype=torch.float64) for rec in records]
-    return forces, positions, run.membrane.control_points.detach().clone()
+    return forces, positions, shapes
 
 
 class TubeModel:
@@ -105,13 +113,15 @@ class TubeModel:
         heights: (K,) obstacle heights in nm, in order.
         hold_chart: every step in a chart held at a reference (normal unknowns; :meth:`set_references`
             first), else every step from the last.
+        profiles: "every" (a radius profile at every height) or "last" (at the last height only).
     """
 
-    def __init__(self, scene: Scene, heights, hold_chart: bool = False):
+    def __init__(self, scene: Scene, heights, hold_chart: bool = False, profiles: str = "every"):
         self.run = build(scene)
         self.problem = self.run.problem
         self.heights = list(heights)
         self.held = hold_chart
+        self.profiled = list(range(len(self.heights))) if profiles == "every" else [len(self.heights) - 1]
         names = ["bending.mu_bend", "tension.sigma", "obstacles.points"]
         self.equilibrium = Equilibrium(self.problem, self.run.settings, names, hold_chart=self.held)
         self.flat = self.run.membrane.control_points.detach().clone()
@@ -157,19 +167,24 @@ class TubeModel:
             forces.append(2 * mu_push * torch.clamp(-d, min=0.0))
         return torch.stack(forces)
 
-    def radii(self, x: torch.Tensor) -> torch.Tensor:
-        """(J,) the radius profile of the shape ``x`` (control points) at the levels, nm, differentiable in x."""
+    def radii(self, x: torch.Tensor, height: float) -> torch.Tensor:
+        """(J,) the radius profile of the shape ``x`` (control points) at the levels f_j height, nm,
+        differentiable in x."""
         geo = evaluate_with(self.problem, x, lambda: self.run.membrane(second_order=False))
         rho = torch.linalg.vector_norm(geo.points[:, :2] - L / 2, dim=1)
         radii = []
         for f in LEVELS:
-            window = torch.exp(-0.5 * ((geo.points[:, 2] - f * self.heights[-1]) / WINDOW) ** 2) * geo.weights
+            window = torch.exp(-0.5 * ((geo.points[:, 2] - f * height) / WINDOW) ** 2) * geo.weights
             radii.append((window * rho).sum() / window.sum())
         return torch.stack(radii)
 
+    def profiles(self, shapes) -> torch.Tensor:
+        """(len(profiled) * J,) the radius profiles of the profiled steps' shapes (control points), nm."""
+        return torch.cat([self.radii(shapes[k], self.heights[k]) for k in self.profiled])
+
     def observe(self, states) -> tuple[torch.Tensor, torch.Tensor]:
-        """(forces (K,) pN, radii (J,) nm at the last state), differentiable in the states."""
-        return self.forces(states), self.radii(states[-1][0])
+        """(forces (K,) pN, radii (len(profiled) * J,) nm of the profiled states), differentiable in the states."""
+        return self.forces(states), self.profiles([x for x, _ in states])
 
 
 def loss_of(forces, radii, measured) -> torch.Tensor:
@@ -259,11 +274,15 @@ def figure(path: Path, model: TubeModel, measured, fitted, start_curves, history
     ax.set(xlabel="obstacle height z (nm)", ylabel="force F (pN)", title="force-height curve")
     ax.legend()
     ax = fig.add_subplot(1, 3, 2)
-    levels = np.asarray(LEVELS) * model.heights[-1]
-    ax.plot(levels, measured[1].numpy(), "ko", label="measured")
-    ax.plot(levels, start_curves[1].numpy(), "C1--", label="start")
-    ax.plot(levels, fitted[1].numpy(), "C0-", label="fit")
-    ax.set(xlabel="level z (nm)", ylabel="radius R (nm)", title=f"radius profile at z = {model.heights[-1]:g} nm")
+    j = len(LEVELS)
+    for i, k in enumerate(model.profiled):
+        levels, part = np.asarray(LEVELS) * model.heights[k], slice(i * j, (i + 1) * j)
+        first = i == 0
+        ax.plot(levels, measured[1][part].numpy(), "ko", label="measured" if first else None)
+        ax.plot(levels, start_curves[1][part].numpy(), "C1--", label="start" if first else None)
+        ax.plot(levels, fitted[1][part].numpy(), "C0-", label="fit" if first else None)
+    heights = ", ".join(f"{model.heights[k]:g}" for k in model.profiled)
+    ax.set(xlabel="level z (nm)", ylabel="radius R (nm)", title=f"radius profiles at z = {heights} nm")
     ax.legend()
     ax = fig.add_subplot(1, 3, 3)
     ax.semilogy([h["loss"] for h in history], "o-", ms=3)
@@ -283,6 +302,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--unknowns", choices=UNKNOWNS, default="control_points",
                         help="control_points: the measurement by the ordinary time loop; normal: the former mode, "
                              "measurement and fit in held charts")
+    parser.add_argument("--profiles", choices=("every", "last"), default="every",
+                        help="the radius profile at every height, or at the last only")
     args = parser.parse_args(argv)
     if args.n < 5:
         parser.error(f"--n must be at least 5, got {args.n}")
@@ -293,13 +314,13 @@ def main(argv=None) -> dict:
     torch.set_num_threads(1)
     begin = time.perf_counter()
     scene = scene_of(args.n, args.heights, args.unknowns)  # at the hidden kappa and sigma of the tube scene
-    model = TubeModel(scene, args.heights, hold_chart=args.unknowns == "normal")
+    model = TubeModel(scene, args.heights, hold_chart=args.unknowns == "normal", profiles=args.profiles)
     start = (START_OFF[0] * KAPPA, START_OFF[1] * SIGMA)
     hidden = (torch.tensor(KAPPA, dtype=torch.float64), torch.tensor(SIGMA, dtype=torch.float64))
     if args.unknowns == "control_points":  # the measurement: the ordinary time loop at the hidden values
-        forces, model.positions, x_end = measure(scene)
+        forces, model.positions, shapes = measure(scene)
         with torch.no_grad():
-            radii = model.radii(x_end)
+            radii = model.profiles(shapes)
     else:  # the equilibria at the hidden values, in the charts of the scene's own trajectory at the starting guess
         model.set_references(*start)
         with torch.no_grad():
@@ -329,7 +350,7 @@ def main(argv=None) -> dict:
         "gradient_cost_fit": float(np.median(result["costs"])), "loss_at_truth": loss_at_truth,
         "rel_std_per_nm": {"kappa": spread[0], "sigma": spread[1]},
         "n": args.n, "heights": args.heights, "noise": args.noise, "seed": args.seed, "unknowns": args.unknowns,
-        "start": {"kappa": start[0], "sigma": start[1]},
+        "profiles": args.profiles, "start": {"kappa": start[0], "sigma": start[1]},
         "measured": {"forces": measured[0].tolist(), "radii": measured[1].tolist()},
         "fitted": {"forces": fitted[0].tolist(), "radii": fitted[1].tolist()},
         "loss_history": result["history"],

@@ -57,7 +57,8 @@ def main(argv=None) -> list:
     if not all(b > a for a, b in zip(args.heights, args.heights[1:])) or args.heights[0] <= 0:
         parser.error(f"--heights must be positive and increasing, got {args.heights}")
     torch.set_num_threads(1)
-    model = TubeModel(regularity_scene(args.n, args.heights, args.regularity, args.weight), args.heights)
+    model = TubeModel(regularity_scene(args.n, args.heights, args.regularity, args.weight), args.heights,
+                      profiles="last")
     lines = []
     for f_kappa, f_sigma in (SCAN if args.scan else SCAN[:1]):
         theta = [torch.tensor(v, dtype=torch.float64) for v in (f_kappa * KAPPA, f_sigma * SIGMA)]

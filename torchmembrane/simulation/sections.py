@@ -282,9 +282,10 @@ class SolverConfig(Config):
         "the contact-move tolerance as a fraction of the smaller grid spacing min(h1, h2) instead of "
         "fixed_point_tol, so that it scales with the scene (unset: fixed_point_tol, in nm)"))
     stop_on_cycle: Flag = Field(True, description=(
-        "end the solve, unconverged, when the contacts that carry a force come back within a tenth of their "
-        "last move to where they were 2 to 4 freezes before: the fixed point is cycling, and the remaining "
-        "outer iterations would repeat the cycle (simulation.solver.contact_cycle)"))
+        "end the solve, unconverged, when |g| is above its tolerance and the contacts that carry a force come "
+        "back within a tenth of their last move to where they were 2 to 4 freezes before, twice in a row: the "
+        "fixed point is cycling, and the remaining outer iterations would repeat the cycle "
+        "(simulation.solver.contact_cycle)"))
     coordinates: choice("control_points", "normal") = Field("control_points", description=(
         'the unknowns: "control_points" (free xyz of the control points, the paper\'s) or "normal" '
         "(normal displacements of the control points)"))

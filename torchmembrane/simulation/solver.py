@@ -24,7 +24,7 @@ distances (tested in tests/test_fixed_point.py).  A contact that still moves, bu
 no longer changes the forces beyond the tolerance, then does not hold the solve back.
 
 ``config.stop_on_cycle`` ends a solve, unconverged, whose contacts cycle (:func:`contact_cycle`, at two
-freezes in a row):
+freezes in a row) while |g| is above its tolerance:
 an end whose closest point jumps between two places on the surface, each pushed away by the
 force put on it, so that the other becomes the closer one.  The frozen-contact fixed point
 has no solution there, and the remaining outer iterations would only repeat the cycle
@@ -237,7 +237,9 @@ def solve(problem: QuasistaticProblem, optimizer, config: SolverConfig, coordina
             return out
         if outer == config.max_outer:
             break
-        if config.stop_on_cycle and problem.contact is not None and problem.loaded is not None:
+        # only while |g| is above its tolerance: contacts that jitter at round-off (1e-7 nm) under a converged
+        # gradient are the move test's to judge, as before
+        if config.stop_on_cycle and grad > tol and problem.contact is not None and problem.loaded is not None:
             history = [h for h in history[-max(CYCLE_PERIODS):] if h.shape == problem.contact.params.shape]
             history.append(problem.contact.params.clone())
             cycle = contact_cycle(history, problem.loaded, float(problem.membrane.grid.x_max), fixed_tol)

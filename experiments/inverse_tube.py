@@ -2,7 +2,7 @@
 
     python experiments/inverse_tube.py --out DIR [--n 9] [--heights 10 20 30 40] [--noise 0]
                                        [--max-iter 20] [--seed 0] [--unknowns control_points]
-                                       [--profiles every]
+                                       [--profiles every] [--force-sigma 0.1] [--force-noise 0]
 
 The "measurement": the tube scene with free xyz control points (experiments/tube_probe.py,
 ``tube_scene(..., unknowns="control_points")``: a 500 x 500 nm sheet under tension, 24 tethered
@@ -18,11 +18,16 @@ to 5e-9 of the force scale) at a hidden kappa = 82 pN nm and sigma = 0.02 pN/nm,
       R_kj = int rho K(z - z_kj) dA / int K(z - z_kj) dA,
   plus, with ``--noise``, Gaussian noise of that many nm on every R_kj.  A pulling experiment films
   the tube as it rises; the profiles of the lower heights are what pins sigma under noise (the last
-  profile alone leaves it 10 % off at 1 nm of noise, docs/implicit.md).
+  profile alone leaves it 10 % off at 1 nm of noise, docs/model.md);
+* with ``--force-noise``, Gaussian noise of that many pN on every F_k.
 
 The fit starts 30 % off (kappa 1.3 kappa_true, sigma 0.7 sigma_true) and minimizes
 
-    L = sum_k (F_k - F_k^m)^2 / (1 pN)^2 + sum_kj (R_kj - R_kj^m)^2 / (1 nm)^2
+    L = sum_k (F_k - F_k^m)^2 / s_F^2 + sum_kj (R_kj - R_kj^m)^2 / (1 nm)^2
+
+each observation weighted by its uncertainty: s_F = ``--force-sigma`` (default 0.1 pN, the force
+resolution of an optical trap pulling a tether, Neuman & Block, Rev. Sci. Instrum. 75:2787, 2004;
+1 pN let the fit give up half a pN of force to fit the radii' noise), 1 nm for the radii
 
 over u = 5 (ln kappa, ln sigma) with torch.optim.LBFGS (strong Wolfe), every evaluation a full
 trajectory of solves of the same scene with the same solver and settings (torchmembrane.implicit.
@@ -43,7 +48,7 @@ Writes DIR/summary.json (kappa_true, sigma_true, kappa_fit, sigma_fit in pN nm a
 the largest relative difference between the implicit gradient and central differences of full
 trajectories at the start; gradient_cost, one gradient's wall time over one forward trajectory's;
 loss_at_truth; rel_std_per_nm, the relative standard errors of kappa and sigma that 1 nm of noise on the
-radii gives the fit, from the implicit Jacobian at the fit; wall_time in s; the loss history, the
+radii and s_F of noise on the forces give the fit, from the implicit Jacobian at the fit; wall_time in s; the loss history, the
 measured and fitted curves) and DIR/inverse_tube.png.
 """
 from __future__ import annotations
@@ -68,7 +73,8 @@ from torchmembrane.simulation.build import build  # noqa: E402
 from torchmembrane.simulation.loop import simulate  # noqa: E402
 from torchmembrane.simulation.scene import Scene  # noqa: E402
 
-LEVELS = (0.3, 0.4, 0.5, 0.6, 0.7, 0.8)  # radius levels, fractions of the last height
+LEVELS = (0.3, 0.4, 0.5, 0.6, 0.7, 0.8)  # radius levels, fractions of each profiled height
+FORCE_SIGMA = 0.1  # pN, the forces' uncertainty in the loss (module docstring)
 WINDOW = 3.0  # nm, the Gaussian window of a level
 SCALE = 5.0  # the unknowns are u = SCALE ln theta: LBFGS's first step, of unit length in u, moves ln theta by 0.2
 START_OFF = (1.3, 0.7)  # the fit starts at kappa 1.3 kappa_true, sigma 0.7 sigma_true
@@ -122,6 +128,7 @@ class TubeModel:
         self.heights = list(heights)
         self.held = hold_chart
         self.profiled = list(range(len(self.heights))) if profiles == "every" else [len(self.heights) - 1]
+        self.force_sigma = FORCE_SIGMA  # pN, the forces' weight in the loss (loss_of)
         names = ["bending.mu_bend", "tension.sigma", "obstacles.points"]
         self.equilibrium = Equilibrium(self.problem, self.run.settings, names, hold_chart=self.held)
         self.flat = self.run.membrane.control_points.detach().clone()
@@ -187,9 +194,10 @@ class TubeModel:
         return self.forces(states), self.profiles([x for x, _ in states])
 
 
-def loss_of(forces, radii, measured) -> torch.Tensor:
+def loss_of(forces, radii, measured, force_sigma: float = FORCE_SIGMA) -> torch.Tensor:
+    """sum ((F - F^m) / s_F)^2 + sum (R - R^m)^2 / (1 nm)^2."""
     f_m, r_m = measured
-    return ((forces - f_m) ** 2).sum() + ((radii - r_m) ** 2).sum()
+    return (((forces - f_m) / force_sigma) ** 2).sum() + ((radii - r_m) ** 2).sum()
 
 
 def fit(model: TubeModel, measured, start, max_iter: int, echo=print) -> dict:
@@ -206,7 +214,7 @@ def fit(model: TubeModel, measured, start, max_iter: int, echo=print) -> dict:
         theta = torch.exp(log_theta / SCALE)
         states = model.trajectory(theta[0], theta[1])
         forward = time.perf_counter() - begin
-        loss = loss_of(*model.observe(states), measured)
+        loss = loss_of(*model.observe(states), measured, model.force_sigma)
         begin = time.perf_counter()
         loss.backward()
         costs.append((time.perf_counter() - begin) / forward)
@@ -228,14 +236,14 @@ def check_gradient(model: TubeModel, measured, start, step: float = 1e-3) -> tup
     begin = time.perf_counter()
     states = model.trajectory(theta[0], theta[1])
     forward = time.perf_counter() - begin
-    loss = loss_of(*model.observe(states), measured)
+    loss = loss_of(*model.observe(states), measured, model.force_sigma)
     begin = time.perf_counter()
     grads = torch.autograd.grad(loss, theta)
     cost = (time.perf_counter() - begin) / forward
 
     def full(v):
         with torch.no_grad():
-            return float(loss_of(*model.observe(model.trajectory(v[0], v[1])), measured))
+            return float(loss_of(*model.observe(model.trajectory(v[0], v[1])), measured, model.force_sigma))
 
     worst = 0.0
     for i in range(2):
@@ -246,10 +254,12 @@ def check_gradient(model: TubeModel, measured, start, step: float = 1e-3) -> tup
     return worst, cost
 
 
-def standard_errors(model: TubeModel, kappa: float, sigma: float) -> tuple[float, float]:
-    """(std of ln kappa, std of ln sigma) that 1 nm of independent noise on every radius gives the fit (the forces
-    noise-free), linearized at (kappa, sigma): cov = A^-1 J_R^T J_R A^-1 with A = J^T J, J the implicit Jacobian
-    of the observations in (ln kappa, ln sigma) (one backward pass per observation)."""
+def standard_errors(model: TubeModel, kappa: float, sigma: float,
+                    force_sigma: float = FORCE_SIGMA) -> tuple[float, float]:
+    """(std of ln kappa, std of ln sigma) that independent noise of 1 nm on every radius and of ``force_sigma`` on
+    every force gives the fit, linearized at (kappa, sigma): with W = diag(1 / s_i^2) the loss's weights (the
+    same s_i as the noise), cov = (J^T W J)^-1, J the implicit Jacobian of the observations in
+    (ln kappa, ln sigma) (one backward pass per observation)."""
     theta = [torch.tensor(v, dtype=torch.float64, requires_grad=True) for v in (kappa, sigma)]
     forces, radii = model.observe(model.trajectory(*theta))
     rows = []
@@ -257,9 +267,8 @@ def standard_errors(model: TubeModel, kappa: float, sigma: float) -> tuple[float
         grads = torch.autograd.grad(value, theta, retain_graph=True)
         rows.append([float(g * t.detach()) for g, t in zip(grads, theta)])  # d/d ln theta = theta d/d theta
     jac = np.asarray(rows)  # (K + J, 2)
-    inverse = np.linalg.inv(jac.T @ jac)
-    radial = jac[len(forces):]
-    cov = inverse @ (radial.T @ radial) @ inverse
+    weights = np.r_[np.full(len(forces), force_sigma ** -2.0), np.ones(len(radii))]
+    cov = np.linalg.inv(jac.T @ (weights[:, None] * jac))
     return tuple(float(v) for v in np.sqrt(np.diag(cov)))
 
 
@@ -297,6 +306,9 @@ def main(argv=None) -> dict:
     parser.add_argument("--n", type=int, default=9, help="grid points per side")
     parser.add_argument("--heights", type=float, nargs="+", default=[10.0, 20.0, 30.0, 40.0], help="nm")
     parser.add_argument("--noise", type=float, default=0.0, help="nm of Gaussian noise on the measured radii")
+    parser.add_argument("--force-noise", type=float, default=0.0, help="pN of Gaussian noise on the measured forces")
+    parser.add_argument("--force-sigma", type=float, default=FORCE_SIGMA,
+                        help="pN, the forces' uncertainty: their weight in the loss against 1 nm for a radius")
     parser.add_argument("--max-iter", type=int, default=20, help="LBFGS iterations")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--unknowns", choices=UNKNOWNS, default="control_points",
@@ -311,10 +323,15 @@ def main(argv=None) -> dict:
         parser.error(f"--heights must be positive and increasing, got {args.heights}")
     if args.noise < 0:
         parser.error(f"--noise must be >= 0, got {args.noise}")
+    if args.force_noise < 0:
+        parser.error(f"--force-noise must be >= 0, got {args.force_noise}")
+    if not args.force_sigma > 0:
+        parser.error(f"--force-sigma must be > 0, got {args.force_sigma}")
     torch.set_num_threads(1)
     begin = time.perf_counter()
     scene = scene_of(args.n, args.heights, args.unknowns)  # at the hidden kappa and sigma of the tube scene
     model = TubeModel(scene, args.heights, hold_chart=args.unknowns == "normal", profiles=args.profiles)
+    model.force_sigma = args.force_sigma
     start = (START_OFF[0] * KAPPA, START_OFF[1] * SIGMA)
     hidden = (torch.tensor(KAPPA, dtype=torch.float64), torch.tensor(SIGMA, dtype=torch.float64))
     if args.unknowns == "control_points":  # the measurement: the ordinary time loop at the hidden values
@@ -325,11 +342,13 @@ def main(argv=None) -> dict:
         model.set_references(*start)
         with torch.no_grad():
             forces, radii = model.observe(model.trajectory(*hidden))
-    noise = torch.randn(radii.shape, generator=torch.Generator().manual_seed(args.seed), dtype=torch.float64)
-    measured = (forces.detach(), (radii + args.noise * noise).detach())
+    generator = torch.Generator().manual_seed(args.seed)
+    noise = torch.randn(radii.shape, generator=generator, dtype=torch.float64)
+    force_noise = torch.randn(forces.shape, generator=generator, dtype=torch.float64)
+    measured = ((forces + args.force_noise * force_noise).detach(), (radii + args.noise * noise).detach())
     print(f"measured: forces {[round(float(f), 4) for f in forces]} pN, radii {[round(float(r), 2) for r in radii]} nm")
     with torch.no_grad():  # the fit's model at the hidden values against the noiseless measurement
-        loss_at_truth = float(loss_of(*model.observe(model.trajectory(*hidden)), (forces, radii)))
+        loss_at_truth = float(loss_of(*model.observe(model.trajectory(*hidden)), (forces, radii), model.force_sigma))
     print(f"the fit's loss at the hidden values against the noiseless measurement: {loss_at_truth:.2e}")
     fd_error, cost = check_gradient(model, measured, start)
     print(f"implicit gradient against central differences of full trajectories: {fd_error:.2e}; "
@@ -340,8 +359,9 @@ def main(argv=None) -> dict:
     with torch.no_grad():
         fitted = model.observe(model.trajectory(torch.tensor(result["kappa"], dtype=torch.float64),
                                                 torch.tensor(result["sigma"], dtype=torch.float64)))
-    spread = standard_errors(model, result["kappa"], result["sigma"])
-    print(f"1 nm of noise on the radii gives the fit a relative standard error of {spread[0]:.3f} in kappa and "
+    spread = standard_errors(model, result["kappa"], result["sigma"], args.force_sigma)
+    print(f"1 nm of noise on the radii and {args.force_sigma:g} pN on the forces give the fit a relative standard "
+          f"error of {spread[0]:.3f} in kappa and "
           f"{spread[1]:.3f} in sigma")
     summary = {
         "kappa_true": KAPPA, "sigma_true": SIGMA, "kappa_fit": result["kappa"], "sigma_fit": result["sigma"],
@@ -349,7 +369,8 @@ def main(argv=None) -> dict:
         "fd_rel_error": fd_error, "gradient_cost": cost,
         "gradient_cost_fit": float(np.median(result["costs"])), "loss_at_truth": loss_at_truth,
         "rel_std_per_nm": {"kappa": spread[0], "sigma": spread[1]},
-        "n": args.n, "heights": args.heights, "noise": args.noise, "seed": args.seed, "unknowns": args.unknowns,
+        "n": args.n, "heights": args.heights, "noise": args.noise, "force_noise": args.force_noise,
+        "force_sigma": args.force_sigma, "seed": args.seed, "unknowns": args.unknowns,
         "profiles": args.profiles, "start": {"kappa": start[0], "sigma": start[1]},
         "measured": {"forces": measured[0].tolist(), "radii": measured[1].tolist()},
         "fitted": {"forces": fitted[0].tolist(), "radii": fitted[1].tolist()},

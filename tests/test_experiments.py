@@ -179,3 +179,19 @@ def test_tube_regularity_solves_the_inverse_tube_scene_at_one_height(load_script
     with pytest.raises(SystemExit) as exit_info:
         script.main(["--weight", "0"])
     assert exit_info.value.code == 2 and "--weight must be > 0" in capsys.readouterr().err
+
+
+def test_inverse_tube_weighs_each_observation_by_its_uncertainty_and_refuses_bad_ones(load_script, capsys):
+    """The loss is sum ((F - F^m) / s_F)^2 + sum (R - R^m)^2 / (1 nm)^2; a non-positive s_F or negative noise exits 2."""
+    import torch
+
+    script = load_script("experiments/inverse_tube.py")
+    forces, radii = torch.tensor([2.0, 4.0], dtype=torch.float64), torch.tensor([50.0, 40.0, 30.0], dtype=torch.float64)
+    measured = (forces + torch.tensor([0.1, -0.2], dtype=torch.float64), radii + torch.tensor([1.0, 0.0, -2.0], dtype=torch.float64))
+    assert float(script.loss_of(forces, radii, measured, 0.1)) == pytest.approx(1.0 + 4.0 + 1.0 + 4.0)
+    assert float(script.loss_of(forces, radii, measured, 1.0)) == pytest.approx(0.01 + 0.04 + 5.0)
+    for flag, value, message in (("--force-sigma", "0", "--force-sigma must be > 0"),
+                                 ("--force-noise", "-1", "--force-noise must be >= 0")):
+        with pytest.raises(SystemExit) as exit_info:
+            script.main(["--out", "unused", flag, value])
+        assert exit_info.value.code == 2 and message in capsys.readouterr().err

@@ -117,3 +117,45 @@ def test_stop_on_cycle_is_a_solver_option_that_can_be_turned_off():
     assert SolverConfig(stop_on_cycle=False).stop_on_cycle is False
     with pytest.raises(ValueError, match="stop_on_cycle"):
         SolverConfig(stop_on_cycle="sometimes")
+
+
+def _solve_with_jumping_contact(stop_on_cycle: bool):
+    """The minimal scene with its obstacle 5 nm beyond the sheet, whose contact is made to jump 30 nm back and
+    forth in s1 at every freeze, between two fixed places (as an end's closest point between two places at the
+    band's edge)."""
+    from pathlib import Path
+
+    from torchmembrane.simulation.build import build
+    from torchmembrane.simulation.problem import ContactPoints
+    from torchmembrane.simulation.scene import Scene, load_scene
+    from torchmembrane.simulation.solver import make_coordinates, make_optimizer, solve
+
+    data = load_scene(Path(__file__).resolve().parents[1] / "experiments" / "scenes" / "minimal.toml").to_dict()
+    data["solver"].update(stop_on_cycle=stop_on_cycle, max_outer=8, method="newton")  # as the lamellipodium
+    data["obstacles"][0]["position"][2] = 5.0  # beyond the sheet at z = 0: it pushes
+    run = build(Scene.from_dict(data))
+    problem, closest, freezes = run.problem, run.problem.contacts, []
+
+    places = []
+
+    def jumping():  # two fixed places either side of the first closest point, 6 nm apart in s1
+        contact = closest()
+        if not places:
+            for shift in (-3.0, 3.0):
+                place = contact.params.clone()
+                place[0, 0] += shift
+                places.append(place)
+        freezes.append(places[len(freezes) % 2])
+        return ContactPoints(problem.membrane.basis.at(freezes[-1]), contact.images)
+
+    problem.contacts = jumping
+    coordinates = make_coordinates(problem, run.settings)
+    return solve(problem, make_optimizer(coordinates, run.settings), run.settings, coordinates), len(freezes)
+
+
+def test_a_solve_whose_contact_jumps_back_and_forth_stops_on_the_cycle_unconverged():
+    summary, freezes = _solve_with_jumping_contact(stop_on_cycle=True)
+    assert not summary.converged and "cycle with period 2" in summary.reason
+    assert freezes <= 6  # the cycle seen at two freezes in a row, not the 8 outer iterations
+    summary, freezes = _solve_with_jumping_contact(stop_on_cycle=False)
+    assert not summary.converged and summary.outer_iterations == 8 and freezes == 9

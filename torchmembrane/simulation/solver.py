@@ -178,7 +178,7 @@ def contact_cycle(history: list[torch.Tensor], loaded: torch.Tensor, x_max: floa
 
     Args:
         history: the (M, 2) contact parameters of this solve's freezes, the newest last.
-        loaded: (M,) bool, the contacts that carry a force (only they are compared).
+        loaded: (M,) bool, the contacts that carry a force at one of these freezes (only they are compared).
         x_max: the period in s1.
         floor: moves up to this (nm) are converged, not cycling.
 
@@ -240,9 +240,10 @@ def solve(problem: QuasistaticProblem, optimizer, config: SolverConfig, coordina
         # only while |g| is above its tolerance: contacts that jitter at round-off (1e-7 nm) under a converged
         # gradient are the move test's to judge, as before
         if config.stop_on_cycle and grad > tol and problem.contact is not None and problem.loaded is not None:
-            history = [h for h in history[-max(CYCLE_PERIODS):] if h.shape == problem.contact.params.shape]
-            history.append(problem.contact.params.clone())
-            cycle = contact_cycle(history, problem.loaded, float(problem.membrane.grid.x_max), fixed_tol)
+            history = [h for h in history[-max(CYCLE_PERIODS):] if h[0].shape == problem.contact.params.shape]
+            history.append((problem.contact.params.clone(), problem.loaded.clone()))
+            loaded = torch.stack([h[1] for h in history]).any(dim=0)  # loaded at any of the freezes compared
+            cycle = contact_cycle([h[0] for h in history], loaded, float(problem.membrane.grid.x_max), fixed_tol)
             cycling = cycling + 1 if cycle is not None else 0
             if cycling == 2:  # twice in a row: a single near-return is not yet a cycle
                 period, back, last = cycle

@@ -104,7 +104,7 @@ def run_one(setting: Setting, seed: int, duration: float, folder: str) -> dict:
     from torchmembrane.simulation.scene import Scene
 
     out = Path(folder)
-    done = out / "summary.json"
+    done = out / "summary.json"  # run_scene's at the end of the run, then with the measures added
     if not done.exists():
         torch.set_num_threads(1)
         scene = Scene.from_dict(scene_data(setting, seed, duration))
@@ -112,9 +112,10 @@ def run_one(setting: Setting, seed: int, duration: float, folder: str) -> dict:
         summary = run_scene(scene, out, resume=resume, overwrite=not resume and out.exists(), progress=False)
         if summary.get("stopped"):
             raise RuntimeError(f"{out}: the run stopped at step {summary['step']}")
+    summary = json.loads(done.read_text())
+    if not isinstance(summary.get("time"), list):  # the run finished but was stopped before its measures
         summary.update(measure(out, filament_states(out), 150.0))
         write_json_atomic(done, summary)
-    summary = json.loads(done.read_text())
     times = summary["time"]
     at = min(range(len(times)), key=lambda i: abs(times[i] - duration))
     hist = summary["orientation_hist"][max(summary["orientation_hist"], key=float)]  # the one at the end

@@ -142,3 +142,26 @@ def test_a_worker_leaves_when_the_study_that_started_it_is_killed():
     while _running(child) and time.monotonic() < deadline:
         time.sleep(0.1)
     assert not _running(child)
+
+
+def test_a_run_stopped_between_its_end_and_its_measures_is_measured_when_read_back(tmp_path, monkeypatch):
+    """run_scene writes summary.json at the end of a run; a study stopped before it added the measures (the
+    lists) must not read that file as done: reading it back measures the run and writes them."""
+    setting = study.Setting("resolution", 7, 13, 0.1)
+    folder = tmp_path / "run"
+    folder.mkdir()
+    (folder / "summary.json").write_text(json.dumps({"time": 0.3, "wall_time": 1.0, "steps": 3}))
+    calls = []
+
+    def measured(out, states, behind):
+        calls.append(out)
+        return {"time": [0.0, 0.3], "thickness": [160.0, 161.0],
+                "orientation_hist": {"0.3": {"edges": [0.0, 1.0], "counts": [2]}}}
+
+    import lamellipodium
+    monkeypatch.setattr(lamellipodium, "measure", measured)
+    monkeypatch.setattr(lamellipodium, "filament_states", lambda out: [])
+    row = study.run_one(setting, 0, 0.3, str(folder))
+    assert calls == [folder] and row["thickness"] == 161.0 and row["time"] == 0.3
+    assert json.loads((folder / "summary.json").read_text())["thickness"] == [160.0, 161.0]
+    assert study.run_one(setting, 0, 0.3, str(folder))["thickness"] == 161.0 and len(calls) == 1  # now done

@@ -120,15 +120,17 @@ class TubeModel:
         hold_chart: every step in a chart held at a reference (normal unknowns; :meth:`set_references`
             first), else every step from the last.
         profiles: "every" (a radius profile at every height) or "last" (at the last height only).
+        force_sigma: pN, the forces' uncertainty, their weight in the loss (loss_of).
     """
 
-    def __init__(self, scene: Scene, heights, hold_chart: bool = False, profiles: str = "every"):
+    def __init__(self, scene: Scene, heights, hold_chart: bool = False, profiles: str = "every",
+                 force_sigma: float = FORCE_SIGMA):
         self.run = build(scene)
         self.problem = self.run.problem
         self.heights = list(heights)
         self.held = hold_chart
         self.profiled = list(range(len(self.heights))) if profiles == "every" else [len(self.heights) - 1]
-        self.force_sigma = FORCE_SIGMA  # pN, the forces' weight in the loss (loss_of)
+        self.force_sigma = force_sigma
         names = ["bending.mu_bend", "tension.sigma", "obstacles.points"]
         self.equilibrium = Equilibrium(self.problem, self.run.settings, names, hold_chart=self.held)
         self.flat = self.run.membrane.control_points.detach().clone()
@@ -330,8 +332,8 @@ def main(argv=None) -> dict:
     torch.set_num_threads(1)
     begin = time.perf_counter()
     scene = scene_of(args.n, args.heights, args.unknowns)  # at the hidden kappa and sigma of the tube scene
-    model = TubeModel(scene, args.heights, hold_chart=args.unknowns == "normal", profiles=args.profiles)
-    model.force_sigma = args.force_sigma
+    model = TubeModel(scene, args.heights, hold_chart=args.unknowns == "normal", profiles=args.profiles,
+                      force_sigma=args.force_sigma)
     start = (START_OFF[0] * KAPPA, START_OFF[1] * SIGMA)
     hidden = (torch.tensor(KAPPA, dtype=torch.float64), torch.tensor(SIGMA, dtype=torch.float64))
     if args.unknowns == "control_points":  # the measurement: the ordinary time loop at the hidden values

@@ -41,6 +41,13 @@ from ..optim.hessian import block_hessians, element_points, mode_coupling, point
 from ..optim.preconditioner import HessianApproximation, local_hessian
 
 
+def parameter_moves(a: torch.Tensor, b: torch.Tensor, x_max: float) -> torch.Tensor:
+    """(M,) |a - b| of (M, 2) parameter points, the s1 difference taken across the periodic seam."""
+    ds = a - b
+    ds[:, 0] = torch.remainder(ds[:, 0] + x_max / 2, x_max) - x_max / 2
+    return torch.linalg.vector_norm(ds, dim=-1)
+
+
 @dataclasses.dataclass(frozen=True)
 class ContactPoints:
     """Frozen contact points of the obstacles.
@@ -171,9 +178,7 @@ class QuasistaticProblem(nn.Module):
             return float("inf")
         if new.params.shape[0] == 0:
             return 0.0
-        ds = new.params - old.params
-        ds[:, 0] = torch.remainder(ds[:, 0] + self.membrane.grid.x_max / 2, self.membrane.grid.x_max) - self.membrane.grid.x_max / 2
-        moves = torch.linalg.vector_norm(ds, dim=-1)
+        moves = parameter_moves(new.params, old.params, float(self.membrane.grid.x_max))
         if old_loaded is not None and old_loaded.shape == self._loaded.shape:
             moves = torch.where(old_loaded | self._loaded, moves, torch.zeros_like(moves))
         return float(moves.max())

@@ -48,7 +48,7 @@ import torch
 from ..optim import PreconditionedLBFGS
 from ..optim.linesearch import backtracking
 from .coordinates import ControlPointCoordinates, NormalCoordinates, TranslatingNormalCoordinates
-from .problem import QuasistaticProblem
+from .problem import QuasistaticProblem, parameter_moves
 from .sections import SolverConfig
 
 
@@ -165,13 +165,6 @@ def _newton_step(apply, coords, closure, energy: float) -> _Inner:
     return _Inner(ls.ok, 1, ls.evaluations + (0 if ls.ok else 1), ls.evaluations, ls.value)
 
 
-def _wrapped_moves(a: torch.Tensor, b: torch.Tensor, x_max: float) -> torch.Tensor:
-    """(M,) |a - b| of (M, 2) parameter points, the s1 difference taken across the periodic seam."""
-    ds = a - b
-    ds[:, 0] = torch.remainder(ds[:, 0] + x_max / 2, x_max) - x_max / 2
-    return torch.linalg.vector_norm(ds, dim=-1)
-
-
 def contact_cycle(history: list[torch.Tensor], loaded: torch.Tensor, x_max: float, floor: float,
                   ratio: float = CYCLE_RATIO, periods=CYCLE_PERIODS) -> tuple[int, float, float] | None:
     """Whether the fixed point's contacts cycle: (period, came back within nm, last move nm) or None.
@@ -188,12 +181,12 @@ def contact_cycle(history: list[torch.Tensor], loaded: torch.Tensor, x_max: floa
     if len(history) < 3 or not bool(loaded.any()):
         return None
     newest = history[-1][loaded]
-    last = float(_wrapped_moves(newest, history[-2][loaded], x_max).max())
+    last = float(parameter_moves(newest, history[-2][loaded], x_max).max())
     if last <= floor:
         return None
     for p in periods:
         if len(history) > p:
-            back = float(_wrapped_moves(newest, history[-1 - p][loaded], x_max).max())
+            back = float(parameter_moves(newest, history[-1 - p][loaded], x_max).max())
             if back <= ratio * last:
                 return p, back, last
     return None
@@ -237,13 +230,14 @@ def solve(problem: QuasistaticProblem, optimizer, config: SolverConfig, coordina
             return out
         if outer == config.max_outer:
             break
-        # only while |g| is above its tolerance: contacts that jitter at round-off (1e-7 nm) under a converged
-        # gradient are the move test's to judge, as before
-        if config.stop_on_cycle and grad > tol and problem.contact is not None and problem.loaded is not None:
+        if config.stop_on_cycle and problem.contact is not None and problem.loaded is not None:
             history = [h for h in history[-max(CYCLE_PERIODS):] if h[0].shape == problem.contact.params.shape]
-            history.append((problem.contact.params.clone(), problem.loaded.clone()))
+            history.append((problem.contact.params.clone(), problem.loaded.clone()))  # every freeze, in order
             loaded = torch.stack([h[1] for h in history]).any(dim=0)  # loaded at any of the freezes compared
-            cycle = contact_cycle([h[0] for h in history], loaded, float(problem.membrane.grid.x_max), fixed_tol)
+            # only while |g| is above its tolerance: contacts that jitter at round-off (1e-7 nm) under a
+            # converged gradient are the move test's to judge, as before
+            cycle = (contact_cycle([h[0] for h in history], loaded, float(problem.membrane.grid.x_max), fixed_tol)
+                     if grad > tol else None)
             cycling = cycling + 1 if cycle is not None else 0
             if cycling == 2:  # twice in a row: a single near-return is not yet a cycle
                 period, back, last = cycle

@@ -162,7 +162,8 @@ def test_dict_round_trip():
         "solver": {"method": "newton", "max_iter": 50, "grad_tol": 1e-5, "history": 5, "max_outer": 3,
                    "fixed_point_tol": 1e-2, "fixed_point_test": "gradient", "stop_on_cycle": False, "coordinates": "normal",
                    "predict_translation": False, "reparametrize": True,
-                   "reparametrize_target": "area", "reparametrize_iter": 50, "reparametrize_fidelity": 1e3},
+                   "reparametrize_target": "area", "reparametrize_iter": 50, "reparametrize_every": 3,
+                   "reparametrize_fidelity": 1e3},
         "output": {"checkpoint_every": 1, "mesh_every": 2, "tensorboard": False, "figures": False},
     }
     scene = Scene.from_dict(data)
@@ -420,6 +421,7 @@ def test_dict_errors_name_the_field_without_a_file():
 @pytest.mark.parametrize("key, value, message", [
     ("reparametrize_target", "volume", "must be one of 'metric', 'area', got 'volume'"),
     ("reparametrize_iter", 0, "must be >= 1, got 0"),
+    ("reparametrize_every", 0, "must be >= 1, got 0"),
     ("reparametrize_fidelity", -1.0, "must be > 0, got -1"),
 ])
 def test_bad_reparametrize_settings_are_named(key, value, message):
@@ -436,3 +438,30 @@ def test_reparametrize_settings_reach_the_reparametrizer():
                           reparametrize_iter=7, reparametrize_fidelity=250.0)
     rp = build(Scene.from_dict(data)).reparametrizer
     assert (rp.target, rp.max_iter, rp.fidelity) == ("area", 7, 250.0)
+
+
+def test_reparametrize_every_k_steps_and_the_count_is_checkpointed():
+    # with reparametrize_every = 2 the re-parametrization runs before steps 0, 2, 4, ...; its count is
+    # process state, so a run restored from a checkpoint keeps the schedule
+    from torchmembrane.simulation.loop import Simulation
+    from torchmembrane.simulation.processes import Reparametrize
+
+    data = load_scene(SCENES / "minimal.toml").to_dict()
+    data["solver"].update(coordinates="normal", reparametrize=True, reparametrize_every=2, reparametrize_iter=2)
+    data["time"].update(t_end=5 * data["time"]["dt"])
+    run = build(Scene.from_dict(data))
+    process = next(p for p in run.processes if isinstance(p, Reparametrize))
+    rp, done = process.reparametrizer, []
+    real_step = rp.step
+    rp.step = lambda membrane: done.append(int(process.steps)) or real_step(membrane)
+    sim = Simulation(run, t_end=data["time"]["t_end"])
+    for _ in range(4):  # the relaxation (no processes), then three steps
+        sim.step()
+    assert done == [0, 2]
+    saved = process.state()
+    assert int(saved["steps"]) == 3
+    process.steps.zero_()
+    process.load_state(saved)
+    sim.step()
+    sim.step()
+    assert done == [0, 2, 4]

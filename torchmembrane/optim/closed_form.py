@@ -38,14 +38,22 @@ class _Blocks:
     """Builds sum W C W^T + structured 3 x 3 blocks, the form every Hessian here takes.
 
     W (N, 18, r) holds gradients as columns, C (N, r, r) their symmetric coefficients; the
-    blocks are identity or cross-product matrices at a few (slot, slot) places.
+    blocks are identity or cross-product matrices at a few (slot, slot) places, kept apart
+    (a dict of (N, 3, 3) blocks and one of (N,) identity coefficients) and added into the
+    (N, 18, 18) result in place: a dense (slot, slot, point) buffer, mostly zeros, and its
+    transposed copy cost half of a build at the section 4 size.
     """
 
     def __init__(self, derivs: torch.Tensor, rank: int):
         n = derivs.shape[1]
         self.w = derivs.new_zeros((n, 6, 3, rank))
         self.c = derivs.new_zeros((n, rank, rank))
-        self.extra = derivs.new_zeros((6, 6, n, 3, 3))  # (slot, slot, point, xyz, xyz): contiguous blocks
+        self.blocks: dict[tuple[int, int], torch.Tensor] = {}  # (slot, slot) -> (N, 3, 3)
+        self.scalars: dict[tuple[int, int], torch.Tensor] = {}  # (slot, slot) -> (N,): that times I
+
+    @staticmethod
+    def _add(table: dict, key: tuple[int, int], value: torch.Tensor) -> None:
+        table[key] = table[key] + value if key in table else value
 
     def pair(self, i: int, j: int, x: torch.Tensor) -> None:
         """Add x (w_i w_j^T + w_j w_i^T), or x w_i w_i^T for i = j."""
@@ -55,21 +63,29 @@ class _Blocks:
 
     def block(self, i: int, j: int, m: torch.Tensor) -> None:
         """Add the (N, 3, 3) block m at (i, j) and its transpose at (j, i)."""
-        self.extra[i, j] += m
-        self.extra[j, i] += m.transpose(1, 2)
+        self._add(self.blocks, (i, j), m)
+        self._add(self.blocks, (j, i), m.transpose(1, 2))
 
     def identity(self, i: int, j: int, x: torch.Tensor) -> None:
         """Add x I at (i, j) (and at (j, i) for i != j)."""
-        m = x[:, None, None] * torch.eye(3, dtype=x.dtype, device=x.device)
-        if i == j:
-            self.extra[i, i] += m
-        else:
-            self.block(i, j, m)
+        self._add(self.scalars, (i, j), x)
+        if i != j:
+            self._add(self.scalars, (j, i), x)
 
     def result(self) -> torch.Tensor:
         n = self.c.shape[0]
         w = self.w.reshape(n, 18, -1)
-        return torch.baddbmm(self.extra.permute(2, 0, 3, 1, 4).reshape(n, 18, 18), w @ self.c, w.transpose(1, 2))
+        out = torch.bmm(w @ self.c, w.transpose(1, 2))  # (N, 18, 18)
+        blocks = dict(self.blocks)
+        eye = torch.eye(3, dtype=out.dtype, device=out.device)
+        for key, x in self.scalars.items():
+            self._add(blocks, key, x[:, None, None] * eye)
+        if blocks:  # every block in one scattered add: flat index 18 (3 i + a) + 3 j + b of entry (a, b) at (i, j)
+            keys = torch.tensor(list(blocks), device=out.device)  # (K, 2)
+            a = torch.arange(3, device=out.device)
+            flat = (18 * (3 * keys[:, 0, None, None] + a[:, None]) + 3 * keys[:, 1, None, None] + a).reshape(-1)
+            out.view(n, 324).index_add_(1, flat, torch.stack(list(blocks.values()), 1).reshape(n, -1))
+        return out
 
 
 def _metric(blocks: _Blocks, derivs: torch.Tensor, cols: tuple[int, int, int, int], scale: torch.Tensor):

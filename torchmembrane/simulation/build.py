@@ -162,7 +162,8 @@ def build(scene: Scene, device: torch.device | str | None = None, points_per_cel
     if s.reparametrize:
         processes.append(Reparametrize(Reparametrizer(geometry, fidelity=s.reparametrize_fidelity,
                                                       max_iter=s.reparametrize_iter, target=s.reparametrize_target,
-                                                      hessian="exact" if s.method == "newton" else "projected")))
+                                                      hessian="exact" if s.method == "newton" else "projected"),
+                                         every=s.reparametrize_every))
     motion = None
     if scene.obstacles:
         motion = PrescribedMotion(scene.obstacles)

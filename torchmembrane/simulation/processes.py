@@ -46,16 +46,25 @@ class ObstacleMotion(Process):
 
 
 class Reparametrize(Process):
-    """Before every time step: regular elements again, the shape kept (simulation.remesh)."""
+    """Before every ``every``-th time step: regular elements again, the shape kept (simulation.remesh).
+
+    Its count of steps is a buffer, so a resumed run re-parametrizes before the same steps.
+    """
 
     name = "reparametrize"
     phase = "before"
     order = 10
 
-    def __init__(self, reparametrizer: Reparametrizer):
+    def __init__(self, reparametrizer: Reparametrizer, every: int = 1):
         super().__init__()
+        if not isinstance(every, int) or every < 1:
+            raise ValueError(f"every must be an integer >= 1, got {every!r}")
         self.__dict__["reparametrizer"] = reparametrizer  # not a submodule: its buffers are built, not state
+        self.every = every
+        self.register_buffer("steps", torch.zeros((), dtype=torch.long))  # steps seen so far
 
     def step(self, ctx: StepContext) -> list[Event]:
-        self.reparametrizer.step(ctx.problem.membrane)
+        if int(self.steps) % self.every == 0:
+            self.reparametrizer.step(ctx.problem.membrane)
+        self.steps += 1
         return []

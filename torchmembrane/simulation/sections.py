@@ -253,8 +253,8 @@ class SolverConfig(Config):
         coordinates: the unknowns, "control_points" (free xyz, the paper's) or "normal"
             (normal displacements of the control points, simulation.coordinates).
         reparametrize: move the parametrization towards the initial one (shape kept)
-            before every time step (simulation.remesh), with target "metric" (each
-            element's shape) or "area" (even area), iterations and fidelity.
+            before every time step, or every ``reparametrize_every``-th (simulation.remesh), with
+            target "metric" (each element's shape) or "area" (even area), iterations and fidelity.
     """
 
     method: choice("lbfgs", "newton") = Field("lbfgs", description=(
@@ -306,6 +306,9 @@ class SolverConfig(Config):
     reparametrize_target: choice(*REPARAMETRIZE_TARGETS) = Field("metric", description=(
         'what the re-parametrization keeps regular: "metric" (each element\'s shape) or "area" (even area)'))
     reparametrize_iter: Count = Field(10, description="L-BFGS iterations of each re-parametrization")
+    reparametrize_every: Count = Field(1, description=(
+        "re-parametrize before every so many time steps (1: before every step); each one catches up with the "
+        "drift since the last"))
     reparametrize_fidelity: Positive = Field(1e4, description="weight of keeping the shape against the "
                                                               "regularity, dimensionless")
 

@@ -248,19 +248,30 @@ def test_the_translation_unknown_has_the_right_gradient_and_newton_inverse(relax
     assert float(torch.linalg.vector_norm(mine - exact) / torch.linalg.vector_norm(exact)) < 1e-3
 
 
-def test_the_rotation_unknown_has_the_right_gradient_and_newton_inverse(relaxed_problem):
+@pytest.mark.parametrize("about", ["centroid", "front"])
+def test_the_rotation_unknown_has_the_right_gradient_and_newton_inverse(relaxed_problem, about):
     problem = relaxed_problem
-    coords = TranslatingNormalCoordinates(problem.membrane, (0.0, 1.0, 0.0), rotation_axis=(1.0, 0.0, 0.0))
+    coords = TranslatingNormalCoordinates(problem.membrane, (0.0, 1.0, 0.0), rotation_axis=(1.0, 0.0, 0.0),
+                                          rotation_centre=about)
     coords.closure(problem.closure)
     g = coords.u.grad.clone()
     base, nu = coords.base.clone(), coords.normals.clone()
-    centre = base.reshape(-1, 3).mean(0)
+    if about == "centroid":
+        centre = base.reshape(-1, 3).mean(0)
+    else:  # the hairpin's tip: the control-point row at s2 = L2/2, the foremost in y, near z = 0 (the sheets
+        grid = problem.membrane.grid  # at +-90 nm; the relaxed ends break the symmetry a little)
+        centre = base[:, round(grid.L2 / (2 * grid.h2)) + 1].mean(0)
+        assert float(centre[1]) == pytest.approx(float(base[..., 1].max()), abs=0.1 * grid.h2)
+        assert abs(float(centre[2])) < 1.0
     spin = torch.linalg.cross(torch.tensor([1.0, 0.0, 0.0], dtype=base.dtype).expand_as(base), base - centre, dim=-1)
+    arm = float(spin.square().sum(-1).mean().sqrt())
+    assert arm > 50.0  # nm: the RMS distance from the axis, which turns the angle into an arc length
+    spin = spin / arm  # the unknown is the arc length at the RMS arm, so that its gradient is a force in pN
 
     def energy(u):
         x = base + u[:-2].reshape(base.shape[:-1])[..., None] * nu + u[-2] * torch.tensor([0.0, 1.0, 0.0],
                                                                                            dtype=base.dtype)
-        x = x + u[-1] * spin  # a x (X - c): a small rotation about x through the centroid
+        x = x + u[-1] * spin  # a x (X - c) / R: a small rotation about x through c
         return functional_call(problem, {"membrane.control_points": x}, ())[0]
 
     u0 = torch.zeros_like(coords.u).requires_grad_(True)
@@ -273,6 +284,12 @@ def test_the_rotation_unknown_has_the_right_gradient_and_newton_inverse(relaxed_
     assert float(torch.linalg.vector_norm(apply(v) - reference) / torch.linalg.vector_norm(reference)) < 1e-3
     with pytest.raises(tm.SceneError, match="rotate: needs translate"):
         tm.Scene.from_dict(small(**{"solver.rotate": [1.0, 0.0, 0.0], "solver.translate": None}))
+    with pytest.raises(tm.SceneError, match='rotate_about: "front" needs rotate'):
+        tm.Scene.from_dict(small(**{"solver.rotate_about": "front"}))
+    from torchmembrane.simulation.solver import make_coordinates
+
+    run = tm.build(tm.Scene.from_dict(small(**{"solver.rotate": [1.0, 0.0, 0.0], "solver.rotate_about": about})))
+    assert make_coordinates(run.problem, run.scene.solver).rotation_centre == about
 
 
 def test_the_measures_of_a_circular_hairpin_are_its_radius_front_and_curvature():

@@ -161,7 +161,7 @@ def test_dict_round_trip():
         "time": {"t_end": 1.0, "dt": 0.05, "refine_events": False},
         "solver": {"method": "newton", "max_iter": 50, "grad_tol": 1e-5, "history": 5, "max_outer": 3,
                    "fixed_point_tol": 1e-2, "fixed_point_test": "gradient", "stop_on_cycle": False, "coordinates": "normal",
-                   "predict_translation": False, "reparametrize": True,
+                   "rotate_about": "front", "predict_translation": False, "reparametrize": True,
                    "reparametrize_target": "area", "reparametrize_iter": 50, "reparametrize_every": 3,
                    "reparametrize_fidelity": 1e3},
         "output": {"checkpoint_every": 1, "mesh_every": 2, "tensorboard": False, "figures": False},

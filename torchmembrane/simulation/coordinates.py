@@ -128,11 +128,23 @@ class NormalCoordinates(nn.Module):
         return scipy.sparse.csc_matrix((nu.reshape(-1), (rows, cols)), shape=(3 * c, c))
 
 
+ROTATION_CENTRES = ("centroid", "front")  # where the rotation unknown's axis passes (TranslatingNormalCoordinates)
+
+
 class TranslatingNormalCoordinates(NormalCoordinates):
     """Normal displacements plus rigid modes of the whole membrane: a translation along a unit t and,
-    optionally, a (linearized) rotation about an axis a through the centroid c of the base control points:
+    optionally, a (linearized) rotation about an axis a through a centre c:
 
-        X_j = X_j^base + w_j nu_j + tau t + theta a x (X_j^base - c),      unknowns u = (w, tau[, theta])
+        X_j = X_j^base + w_j nu_j + tau t + phi a x (X_j^base - c) / R,      unknowns u = (w, tau[, phi])
+
+    R = (mean_j |a x (X_j^base - c)|^2)^(1/2) is the RMS arm, so phi is the arc length (nm) the
+    control points move at that arm, and dE/dphi a force (pN) like every other component of the
+    gradient, which the solver holds to one tolerance in pN.  With the angle itself as the unknown
+    its gradient was a torque in pN nm, R ~ 300 nm times the force: the lamellipodium's solves
+    missed their tolerance on it alone (15 of 37 steps, |g| 1-5 pN nm, while the contacts had
+    stopped moving).  c is the centroid of the base control points (``"centroid"``) or that of
+    the row of control points nearest s2 = L2/2 (``"front"``: the leading edge of a hairpin,
+    around which the piece turns without moving its band against the barbed ends).
 
     With normal displacements alone the rear boundary can move only along its normal, so a
     lamellipodium pushed at its front cannot advance: its flat sheets would have to stretch
@@ -150,10 +162,14 @@ class TranslatingNormalCoordinates(NormalCoordinates):
         membrane: the membrane whose control points it drives.
         direction: t (3,), normalized here; the protrusion direction (the rear boundary's d).
         rotation_axis: a (3,), normalized here, or None for no rotation.
+        rotation_centre: "centroid" or "front" (above).
     """
 
-    def __init__(self, membrane: Membrane, direction, rotation_axis=None):
+    def __init__(self, membrane: Membrane, direction, rotation_axis=None, rotation_centre: str = "centroid"):
         nn.Module.__init__(self)
+        if rotation_centre not in ROTATION_CENTRES:
+            raise ValueError(f"rotation_centre must be one of {ROTATION_CENTRES}, got {rotation_centre!r}")
+        self.rotation_centre = rotation_centre
         self.membrane = membrane
         x = membrane.control_points
         vectors = [_unit_vector("direction", direction, x)]
@@ -183,12 +199,20 @@ class TranslatingNormalCoordinates(NormalCoordinates):
         """() the translation along t, nm."""
         return self.u[-self.modes]
 
+    def centre(self) -> torch.Tensor:
+        """(3,) the point c the rotation's axis passes through (the class docstring)."""
+        if self.rotation_centre == "front":
+            grid = self.membrane.grid
+            row = min(int(round(grid.L2 / 2 / grid.h2)) + 1, self.base.shape[1] - 1)  # s2 = (j2 - 1) h2
+            return self.base[:, row].mean(0)
+        return self.base.reshape(-1, 3).mean(0)
+
     def fields(self) -> torch.Tensor:
-        """(modes, n1 - 1, n2 + 2, 3) the rigid mode fields M: t, then a x (X^base - c)."""
+        """(modes, n1 - 1, n2 + 2, 3) the rigid mode fields M: t, then a x (X^base - c) / R."""
         out = [self.direction.expand_as(self.base)]
         if self.rotates:
-            centre = self.base.reshape(-1, 3).mean(0)
-            out.append(torch.linalg.cross(self.axis.expand_as(self.base), self.base - centre, dim=-1))
+            arm = torch.linalg.cross(self.axis.expand_as(self.base), self.base - self.centre(), dim=-1)
+            out.append(arm / arm.square().sum(-1).mean().sqrt())
         return torch.stack(out)
 
     @torch.no_grad()

@@ -294,9 +294,12 @@ class SolverConfig(Config):
         "this direction is one more unknown (simulation.coordinates.TranslatingNormalCoordinates), so that the "
         "rear boundary can follow a protruding front; unset: none"))
     rotate: Optional[Direction] = Field(None, description=(
-        "with translate: a rigid rotation of the whole membrane about this axis through the centroid of its "
-        "control points is one more unknown, so that the rear plane can turn with the filaments (eq. 9); unset: "
-        "none"))
+        "with translate: a rigid rotation of the whole membrane about this axis through rotate_about is one more "
+        "unknown (the arc length in nm at the control points' RMS arm), so that the rear plane can turn with the "
+        "filaments (eq. 9); unset: none"))
+    rotate_about: choice("centroid", "front") = Field("centroid", description=(
+        'with rotate: the axis passes through the centroid of the control points ("centroid") or through that '
+        'of the row nearest s2 = L2/2 ("front": the leading edge of a hairpin)'))
     predict_translation: Flag = Field(True, description=(
         "with translate: before each solve, move the membrane rigidly along that direction by the last step's "
         "velocity times dt (simulation.predictor), so that the solve starts near its advance; no effect "
@@ -321,6 +324,8 @@ class SolverConfig(Config):
         if self.rotate is not None:
             if self.translate is None:
                 raise field_error("rotate", "needs translate (the rigid modes come together)")
+        elif self.rotate_about != "centroid":
+            raise field_error("rotate_about", f'"{self.rotate_about}" needs rotate (the axis it places)')
         return self
 
 

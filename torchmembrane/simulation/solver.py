@@ -102,7 +102,7 @@ def fixed_point_tolerance(problem: QuasistaticProblem, config: SolverConfig) -> 
 def make_coordinates(problem: QuasistaticProblem, config: SolverConfig):
     """The unknowns of ``config.coordinates`` over the problem's membrane."""
     if config.translate is not None:
-        return TranslatingNormalCoordinates(problem.membrane, config.translate, config.rotate)
+        return TranslatingNormalCoordinates(problem.membrane, config.translate, config.rotate, config.rotate_about)
     return COORDINATES[config.coordinates](problem.membrane)
 
 

@@ -93,6 +93,7 @@ def test_initial_directions_in_the_lamellipodium_plane_face_the_membrane_at_a_un
     (lambda d: d["filaments"].update(count=0), "filaments.count", ">= 1"),
     (lambda d: d["filaments"].update(k_p_max=float("inf")), "filaments.k_p_max", "finite"),
     (lambda d: d["filaments"].update(branch_angle=180.0), "filaments.branch_angle", "must be < 180"),
+    (lambda d: d["filaments"].update(steer_relaxation=-1.0), "filaments.steer_relaxation", ">= 0"),
     (lambda d: d["effects"]["leading_edge"].update(width=1000.0), "effects.leading_edge.width", "smaller than"),
 ])
 def test_inconsistent_filament_scenes_are_refused_by_name(edit, path, message):
@@ -120,6 +121,46 @@ def test_a_step_moves_the_filaments_the_obstacles_follow_and_the_rear_turns_with
     assert torch.allclose(direction, torch.tensor([0.0, math.cos(omega), math.sin(omega)], dtype=direction.dtype))
     assert any(e["kind"] in ("tether", "cap", "branch") for e in record.events)
     assert abs(omega) > 1e-3  # random directions off the plane: the rear did turn
+
+
+def test_the_steered_azimuth_relaxes_towards_the_mean_and_is_checkpointed():
+    # omega_s starts at the mean azimuth, then moves 1 - exp(-dt / tau) of the way to each new mean
+    run = tm.build(tm.Scene.from_dict(small(**{"filaments.steer_rear": True, "filaments.steer_relaxation": 2.0})))
+    process = next(p for p in run.processes if p.name == "filaments")
+    f = process.filaments
+    f.status[:] = TETHERED
+
+    def tilt(angle):  # every direction at this azimuth in the (y, z) plane
+        f.directions[:] = torch.tensor([0.0, math.cos(angle), math.sin(angle)], dtype=f.directions.dtype)
+
+    tilt(0.1)
+    d = process.steered_direction(0.1)
+    assert float(process.omega) == pytest.approx(0.1, rel=1e-12)
+    assert torch.allclose(d, torch.tensor([0.0, math.cos(0.1), math.sin(0.1)], dtype=d.dtype))
+    tilt(0.3)
+    process.steered_direction(0.1)
+    step = 1 - math.exp(-0.1 / 2.0)
+    assert float(process.omega) == pytest.approx(0.1 + step * 0.2, rel=1e-12)
+    for _ in range(200):  # 20 s = 10 tau: it has reached the new mean
+        process.steered_direction(0.1)
+    assert float(process.omega) == pytest.approx(0.3, abs=0.3 * math.exp(-10) * 1.01)
+    saved = process.state()
+    process.omega.fill_(0.0)
+    process.load_state(saved)
+    assert float(process.omega) == float(saved["omega"])
+    del saved["omega"]  # a checkpoint from before the relaxation: the next step starts it at the mean
+    process.load_state(saved)
+    tilt(-0.2)
+    process.steered_direction(0.1)
+    assert float(process.omega) == pytest.approx(-0.2, rel=1e-12)
+    instant = tm.build(tm.Scene.from_dict(small(**{"filaments.steer_rear": True})))  # tau = 0: eq. 9 itself
+    process = next(p for p in instant.processes if p.name == "filaments")
+    process.filaments.status[:] = TETHERED
+    process.filaments.directions[:] = torch.tensor([0.0, math.cos(0.3), math.sin(0.3)], dtype=torch.float64)
+    process.steered_direction(0.1)
+    process.filaments.directions[:] = torch.tensor([0.0, math.cos(0.1), math.sin(0.1)], dtype=torch.float64)
+    process.steered_direction(0.1)
+    assert float(process.omega) == pytest.approx(0.1, rel=1e-12)
 
 
 def test_without_steering_the_rear_keeps_its_direction():

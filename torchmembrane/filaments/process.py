@@ -48,6 +48,8 @@ class FilamentProcess(Process):
         band: (centre, width) of the leading-edge band in s2 (nm), or None: the whole membrane.
         band_width: L (nm) in the branching rate (the band's width, or L2 without a band).
         steer_rear: set the rear term's direction from the mean azimuth (paper eq. 9) every step.
+        steer_relaxation: tau (s) of the steered azimuth: omega_s += (1 - exp(-dt / tau)) (omega - omega_s)
+            each step, from omega_s = omega at the first; 0: omega_s = omega (eq. 9 as written).
         leave_at_rear: filaments behind the rear boundary leave the piece (the module docstring).
         force_law: the ContactLaw of the implicit growth (:func:`contact_law`); None: explicit.
         growth_term: the coupled growth's term (filaments.growth), which then grows the ends in the solve.
@@ -59,7 +61,7 @@ class FilamentProcess(Process):
 
     def __init__(self, filaments: Filaments, config: ActinConfig, x_max: float, band: tuple[float, float] | None,
                  band_width: float, steer_rear: bool = True, leave_at_rear: bool = True, force_law=None,
-                 growth_term=None):
+                 growth_term=None, steer_relaxation: float = 0.0):
         super().__init__()
         self.filaments = filaments
         self.config = config
@@ -67,6 +69,12 @@ class FilamentProcess(Process):
         self.band = band
         self.band_width = float(band_width)
         self.steer_rear = steer_rear
+        if not (steer_relaxation >= 0 and math.isfinite(steer_relaxation)):
+            raise ValueError(f"steer_relaxation must be a finite number >= 0, got {steer_relaxation!r}")
+        self.steer_relaxation = float(steer_relaxation)
+        #: () the steered azimuth omega_s (rad) the rear's direction is set from; nan until the first step
+        self.register_buffer("omega", torch.full((), math.nan, dtype=filaments.ends.dtype,
+                                                 device=filaments.ends.device))
         self.leave_at_rear = leave_at_rear
         self.force_law = force_law
         self.growth_term = growth_term
@@ -129,6 +137,22 @@ class FilamentProcess(Process):
         omega = mean_azimuth(self.filaments.directions, self.filaments.uncapped)
         return torch.stack([torch.zeros_like(omega), torch.cos(omega), torch.sin(omega)])
 
+    def steered_direction(self, dt: float) -> torch.Tensor:
+        """d = (0, cos w_s, sin w_s) (3,), w_s the mean azimuth relaxed over ``steer_relaxation`` (its step).
+
+        The mean over the piece's N ends fluctuates by about its spread / sqrt(N) from step to step:
+        0.2-0.3 degrees with 70-100 ends.  A rigid turn of the piece by that much about its front moves
+        the band's edges 90 nm away by 0.4 nm against ends held by tethers that break at 2 nm; a cell's
+        edge, some 10 um with thousands of ends, has a mean that fluctuates sqrt(20) times less.  The
+        relaxation averages over tau / dt steps (docs/model.md).
+        """
+        omega = mean_azimuth(self.filaments.directions, self.filaments.uncapped).to(self.omega)
+        if self.steer_relaxation == 0 or not bool(torch.isfinite(self.omega)):
+            self.omega.copy_(omega)
+        else:
+            self.omega.add_((1 - math.exp(-dt / self.steer_relaxation)) * (omega - self.omega))
+        return torch.stack([torch.zeros_like(self.omega), torch.cos(self.omega), torch.sin(self.omega)])
+
     def step(self, ctx: StepContext) -> list[Event]:
         problem, f = ctx.problem, self.filaments
         forces, normals, distances, in_band = self.contact(problem)
@@ -152,13 +176,17 @@ class FilamentProcess(Process):
                                       (normals * f.directions[rows]).sum(-1), ctx.dt)
         rear = problem.energy.terms["rear"] if "rear" in problem.energy.terms else None
         if self.steer_rear and rear is not None:
-            rear.set_direction(self.direction())
+            rear.set_direction(self.steered_direction(ctx.dt))
         return events
 
     def state(self) -> dict[str, torch.Tensor]:
-        return {**self.filaments.state(), "inside": self.inside.detach().cpu().clone()}
+        return {**self.filaments.state(), "inside": self.inside.detach().cpu().clone(),
+                "omega": self.omega.detach().cpu().clone()}
 
     def load_state(self, state: dict[str, torch.Tensor]) -> None:
+        omega = state.get("omega")  # a checkpoint from before the relaxation: start it afresh
+        self.omega.fill_(math.nan if omega is None else float(omega))
+        state = {k: v for k, v in state.items() if k != "omega"}
         self.filaments.load_state(state)
         inside = state.get("inside")  # a checkpoint from before the rule: every row an obstacle
         self.inside = (torch.ones(len(self.filaments), dtype=torch.bool) if inside is None

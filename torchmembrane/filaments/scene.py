@@ -36,6 +36,9 @@ class FilamentsConfig(ActinConfig):
     steer_rear: Flag = Field(True, description="set the rear boundary's direction d = (0, cos w, sin w) from the "
                                                "mean azimuth w of the uncapped filaments (paper eq. 9) before "
                                                "every solve, when [effects.rear] is on")
+    steer_relaxation: NonNegative = Field(0.0, description=(
+        "with steer_rear: the rear follows the mean azimuth with this relaxation time, s (each step moves it by "
+        "1 - exp(-dt / tau) of the way); 0: eq. 9 as written, the azimuth of the step itself"))
     leave_at_rear: Flag = Field(True, description=(
         "a filament whose barbed end falls behind the rear boundary has left the frontal piece: it is capped and "
         "no longer an obstacle (docs/model.md); only with [effects.rear]"))

@@ -127,6 +127,7 @@ def _filaments(scene: Scene, geometry, generator: torch.Generator):
     law = contact_law(scene.effects)
     growth = GrowthEffect(cfg, law) if cfg.growth == "coupled" else None
     process = FilamentProcess(filaments, cfg, scene.membrane.x_max, band, band_width, steer_rear=cfg.steer_rear,
+                              steer_relaxation=cfg.steer_relaxation,
                               leave_at_rear=cfg.leave_at_rear, force_law=law if cfg.growth == "implicit" else None,
                               growth_term=None if growth is None else growth.term)
     obstacles = Obstacles(filaments.ends, filaments.tethered, ids=filaments.ids, dtype=geometry.points.dtype,

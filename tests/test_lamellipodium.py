@@ -153,7 +153,7 @@ def test_the_steered_azimuth_relaxes_towards_the_mean_and_is_checkpointed():
     tilt(-0.2)
     process.steered_direction(0.1)
     assert float(process.omega) == pytest.approx(-0.2, rel=1e-12)
-    instant = tm.build(tm.Scene.from_dict(small(**{"filaments.steer_rear": True})))  # tau = 0: eq. 9 itself
+    instant = tm.build(tm.Scene.from_dict(small(**{"filaments.steer_rear": True, "filaments.steer_relaxation": 0.0})))
     process = next(p for p in instant.processes if p.name == "filaments")
     process.filaments.status[:] = TETHERED
     process.filaments.directions[:] = torch.tensor([0.0, math.cos(0.3), math.sin(0.3)], dtype=torch.float64)
@@ -164,7 +164,7 @@ def test_the_steered_azimuth_relaxes_towards_the_mean_and_is_checkpointed():
 
 
 def test_without_steering_the_rear_keeps_its_direction():
-    run = tm.build(tm.Scene.from_dict(small()))  # the shipped scene: steer_rear = false
+    run = tm.build(tm.Scene.from_dict(small(**{"filaments.steer_rear": False})))
     sim = tm.Simulation(run, t_end=0.2)
     sim.step()
     sim.step()
@@ -326,7 +326,7 @@ def test_the_rotation_unknown_has_the_right_gradient_and_newton_inverse(relaxed_
     with pytest.raises(tm.SceneError, match="rotate: needs translate"):
         tm.Scene.from_dict(small(**{"solver.rotate": [1.0, 0.0, 0.0], "solver.translate": None}))
     with pytest.raises(tm.SceneError, match='rotate_about: "front" needs rotate'):
-        tm.Scene.from_dict(small(**{"solver.rotate_about": "front"}))
+        tm.Scene.from_dict(small(**{"solver.rotate": None, "solver.rotate_about": "front"}))
     from torchmembrane.simulation.solver import make_coordinates
 
     run = tm.build(tm.Scene.from_dict(small(**{"solver.rotate": [1.0, 0.0, 0.0], "solver.rotate_about": about})))
@@ -456,7 +456,12 @@ def test_every_filament_capped_is_a_still_network_and_the_solve_goes_on():
 
 
 def test_the_whole_band_s_tethers_break_in_one_step_and_the_run_goes_on():
-    run = tm.build(tm.Scene.from_dict(quiet_filaments()))
+    # with nothing holding its front, the piece's rigid modes (the translation, the rotation about the
+    # front) are resisted by the rear alone: the solve needs 31 outer iterations here (8 without the
+    # rotation), so it gets 40 instead of the scene's 20 (docs/hard-cases.md)
+    data = quiet_filaments()
+    data["solver"]["max_outer"] = 40
+    run = tm.build(tm.Scene.from_dict(data))
     sim = tm.Simulation(run, t_end=0.3)
     sim.step()
     process = next(p for p in run.processes if p.name == "filaments")
@@ -470,6 +475,7 @@ def test_the_whole_band_s_tethers_break_in_one_step_and_the_run_goes_on():
     assert {"kind": "untether", "count": len(f), "force": len(f), "band": 0} in record.events
     assert int(f.tethered.sum()) == 0 and int(run.problem.obstacles.tethered.sum()) == 0
     assert all(math.isfinite(v) for v in record.parts.values()) and record.converged
+    assert record.outer_iterations <= 40
     later = sim.step()
     assert all(math.isfinite(v) for v in later.parts.values())
     assert not any(e["kind"] in ("untether", "rupture") for e in later.events)

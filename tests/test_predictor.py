@@ -41,7 +41,8 @@ def test_the_scene_builds_it_only_with_a_translation_and_the_flag_turns_it_off()
     assert "translation_predictor" in names(small())
     assert "translation_predictor" not in names(small(**{"solver.predict_translation": False}))
     data = small()
-    del data["solver"]["translate"]
+    for key in ("translate", "rotate", "rotate_about"):  # the rotation needs the translation
+        del data["solver"][key]
     assert "translation_predictor" not in names(data)
 
 

@@ -68,7 +68,10 @@ def test_with_the_predictor_a_step_reaches_the_same_shape_within_the_solve_toler
     brings them closer (a predictor that changed the equilibrium would keep them apart).  How many outer
     iterations it saves is measured in benchmarks/bench_lamellipodium.py, not asserted here."""
     gaps = []
-    for tolerances in ({}, {"grad_tol": 4e-5, "fixed_point_tol": 1e-3, "max_outer": 60}):
+    # the rotation about the front is a soft mode on this 7 x 13 grid with 16 ends: the fixed point needs
+    # 23-27 outer iterations at the scene's tolerance (11 without the rotation) and 35-49 at the tight one,
+    # and the two loose shapes end 5.2 nm apart (0.09 nm without it); 0.5 nm at the tight tolerance
+    for tolerances in ({"max_outer": 40}, {"grad_tol": 4e-5, "fixed_point_tol": 1e-3, "max_outer": 80}):
         data = small(count=16, t_end=0.6)
         data["solver"].update(tolerances)
         sim = tm.Simulation(tm.build(tm.Scene.from_dict(data)))

@@ -159,3 +159,43 @@ def test_a_solve_whose_contact_jumps_back_and_forth_stops_on_the_cycle_unconverg
     assert freezes <= 6  # the cycle seen at two freezes in a row, not the 8 outer iterations
     summary, freezes = _solve_with_jumping_contact(stop_on_cycle=False)
     assert not summary.converged and summary.outer_iterations == 8 and freezes == 9
+
+
+def _solve_with_jittering_contact(fixed_point_test: str):
+    """The minimal scene (its L-BFGS solver) whose contact moves 3e-7 nm back and forth in s1 at every freeze,
+    as the inverse tube's contacts did at round-off, with the move tolerance below that (1e-9 nm)."""
+    from pathlib import Path
+
+    from torchmembrane.simulation.build import build
+    from torchmembrane.simulation.problem import ContactPoints
+    from torchmembrane.simulation.scene import Scene, load_scene
+    from torchmembrane.simulation.solver import make_coordinates, make_optimizer, solve
+
+    data = load_scene(Path(__file__).resolve().parents[1] / "experiments" / "scenes" / "minimal.toml").to_dict()
+    data["solver"].update(max_outer=12, fixed_point_tol=1e-9, fixed_point_test=fixed_point_test)
+    data["obstacles"][0]["position"][2] = 5.0  # beyond the sheet at z = 0: it pushes
+    run = build(Scene.from_dict(data))
+    problem, closest, freezes = run.problem, run.problem.contacts, []
+
+    def jittering():
+        contact = closest()
+        params = contact.params.clone()
+        params[0, 0] += 3e-7 * (len(freezes) % 2)
+        freezes.append(params)
+        return ContactPoints(problem.membrane.basis.at(params), contact.images)
+
+    problem.contacts = jittering
+    coordinates = make_coordinates(problem, run.settings)
+    return solve(problem, make_optimizer(coordinates, run.settings), run.settings, coordinates)
+
+
+def test_contacts_that_jitter_under_a_converged_gradient_are_not_a_cycle():
+    # |g| falls to 4e-8 pN (tolerance 1.6e-4) while the contact alternates by 3e-7 nm: a period-2 return
+    # within a tenth of the move, but the cycle stop only judges while |g| is above its tolerance, so the
+    # move test decides: unconverged after all 12 outer iterations, not stopped as a cycle.  Without the
+    # |g| condition the inverse tube's tight solves were refused their gradient.
+    summary = _solve_with_jittering_contact("moves")
+    assert not summary.converged and summary.outer_iterations == 12
+    assert "cycle" not in summary.reason and summary.grad_norm < 1.6e-4
+    summary = _solve_with_jittering_contact("gradient")  # the gradient test ends it at the first freeze with |g| low
+    assert summary.converged and summary.outer_iterations <= 3

@@ -132,11 +132,6 @@ class FilamentProcess(Process):
         self.inside &= ~behind
         return Event("leave", {"count": int(behind.sum()), "capped": int(capped.sum())})
 
-    def direction(self) -> torch.Tensor:
-        """d = (0, cos w, sin w) (3,), w the mean azimuth of the uncapped filaments."""
-        omega = mean_azimuth(self.filaments.directions, self.filaments.uncapped)
-        return torch.stack([torch.zeros_like(omega), torch.cos(omega), torch.sin(omega)])
-
     def steered_direction(self, dt: float) -> torch.Tensor:
         """d = (0, cos w_s, sin w_s) (3,), w_s the mean azimuth relaxed over ``steer_relaxation`` (its step).
 
@@ -186,7 +181,6 @@ class FilamentProcess(Process):
     def load_state(self, state: dict[str, torch.Tensor]) -> None:
         omega = state.get("omega")  # a checkpoint from before the relaxation: start it afresh
         self.omega.fill_(math.nan if omega is None else float(omega))
-        state = {k: v for k, v in state.items() if k != "omega"}
         self.filaments.load_state(state)
         inside = state.get("inside")  # a checkpoint from before the rule: every row an obstacle
         self.inside = (torch.ones(len(self.filaments), dtype=torch.bool) if inside is None

@@ -16,6 +16,7 @@ from ..config import (Config, Count, Direction, Flag, Integer, NonNegative, Numb
 from ..filaments.scene import FilamentsConfig  # noqa: F401 (the [filaments] table, re-exported)
 from ..geometry.basis import MIN_N1, MIN_N2
 from ..geometry.quadrature import RULES
+from .coordinates import ROTATION_CENTRES
 
 SHAPES = ("flat", "hairpin")
 MOTIONS = ("fixed", "piecewise_velocity")
@@ -297,7 +298,7 @@ class SolverConfig(Config):
         "with translate: a rigid rotation of the whole membrane about this axis through rotate_about is one more "
         "unknown (the arc length in nm at the control points' RMS arm), so that the rear plane can turn with the "
         "filaments (eq. 9); unset: none"))
-    rotate_about: choice("centroid", "front") = Field("centroid", description=(
+    rotate_about: choice(*ROTATION_CENTRES) = Field("centroid", description=(
         'with rotate: the axis passes through the centroid of the control points ("centroid") or through that '
         'of the row nearest s2 = L2/2 ("front": the leading edge of a hairpin)'))
     predict_translation: Flag = Field(True, description=(

@@ -306,6 +306,43 @@ def test_a_failed_newton_line_search_restores_the_point():
     assert torch.equal(x.grad, torch.tensor([-2.0, -2.0], dtype=torch.float64))  # the start's gradient again
 
 
+def test_a_settled_newton_step_whose_decrease_is_round_off_is_judged_by_the_gradient():
+    """Near the minimum the predicted decrease g . H^-1 g falls below the energy's ulp, and round-off decides
+    Armijo: here every move raises the energy by one ulp, so backtracking fails (with noise of either sign it
+    accepts a tiny step by chance, and the solve stalls).  Once the contacts have settled the full step is
+    taken if the energy rises by no more than solver.ROUNDOFF_ULPS ulps and |g| halves; while they move, and
+    where |g| does not halve, backtracking judges as before."""
+    import math
+    from types import SimpleNamespace
+
+    from torchmembrane.simulation.solver import ROUNDOFF_ULPS, _newton_step
+
+    offset, target = 1e4, torch.tensor([1e-9, -2e-9], dtype=torch.float64)
+    start = torch.zeros(2, dtype=torch.float64)
+    x = torch.nn.Parameter(start.clone())
+    coords = SimpleNamespace(parameter=x)
+
+    def closure(rise=1.0):
+        x.grad = None
+        value = offset + 0.5 * ((x - target) ** 2).sum()
+        value.backward()
+        moved = not torch.equal(x.detach(), start)
+        return float(value) + (rise * math.ulp(offset) if moved else 0.0), {}
+
+    def newton(scale=1.0, rise=1.0, settled=True):
+        with torch.no_grad():
+            x.copy_(start)
+        energy = closure(rise)[0]
+        return _newton_step(lambda g: scale * g, coords, lambda: closure(rise), energy, settled=settled)  # H = I / scale
+
+    step = newton()
+    assert step.converged and step.evaluations == 1
+    assert torch.allclose(x.detach(), target, rtol=0, atol=1e-20)  # the whole step lands on the minimum
+    for changes in ({"settled": False}, {"scale": 0.1}, {"rise": 2 * ROUNDOFF_ULPS}):
+        step = newton(**changes)  # backtracking: every trial rises, so it fails and restores the start
+        assert not step.converged and torch.equal(x.detach(), start), changes
+
+
 def test_a_relative_fixed_point_tolerance_scales_with_the_grid_spacing():
     from torchmembrane.simulation.sections import SolverConfig
     from torchmembrane.simulation.solver import fixed_point_tolerance

@@ -64,6 +64,15 @@ NEWTON_SHIFT = 1e-3
 CYCLE_RATIO = 0.1
 CYCLE_PERIODS = (2, 3, 4)
 
+# ulps of the energy below which a Newton step's predicted decrease -g . d is round-off: the energy cannot
+# judge such a step.  Armijo then accepts tiny steps by chance and the solve stalls where |g| ~ sqrt(ulp(E) k)
+# (minimal scene with a translation unknown at grad_tol 1e-9: 1.5e-7 pN for 200 outer iterations, the
+# decrease 0.02 ulp of E = -8e3 pN nm).  There, once the contacts have settled, |g| judges the step instead
+# (_newton_step).  While they still move, the damping that chance gives is kept: on the inverse tube at
+# 40 nm the contact points' fixed point is unstable (moves grew 1.2-fold an outer iteration under whole
+# steps) and converges only so
+ROUNDOFF_ULPS = 16.0
+
 COORDINATES = {"normal": NormalCoordinates, "control_points": ControlPointCoordinates}
 
 
@@ -138,11 +147,14 @@ def _inner_step(optimizer, closure, tol: float) -> _Inner:
     return _Inner(done < group["max_iter"], done, state["func_evals"] - evals, 0)
 
 
-def _newton_step(apply, coords, closure, energy: float) -> _Inner:
+def _newton_step(apply, coords, closure, energy: float, settled: bool = False) -> _Inner:
     """One Newton step from the current point (w = 0 after a rebase): d = -H^-1 g, then backtracking.
 
     ``apply(g) = H^-1 g`` with H the exact Hessian in the unknowns (QuasistaticProblem.exact_hessian),
     shifted until positive definite; the step starts at t = 1, where the quadratic model has its minimum.
+    With ``settled`` (the contacts moved no more than the fixed-point tolerance at the last freeze), a step
+    whose predicted decrease is round-off (ROUNDOFF_ULPS) is taken whole if the energy rises by no more and
+    |g| at least halves; otherwise, and always while the contacts move, backtracking judges it.
     """
     params = coords.parameter
     g = params.grad.detach().reshape(-1).clone()
@@ -157,12 +169,19 @@ def _newton_step(apply, coords, closure, energy: float) -> _Inner:
             params.copy_(start + t * d.view_as(params))
         return float(closure()[0])
 
+    extra = 0
+    if settled and -slope <= ROUNDOFF_ULPS * math.ulp(abs(energy)):  # round-off: the gradient judges the step
+        value, extra = phi(1.0), 1
+        grad = params.grad
+        if (math.isfinite(value) and value <= energy + ROUNDOFF_ULPS * math.ulp(abs(energy)) and grad is not None
+                and float(grad.abs().max()) <= 0.5 * float(g.abs().max())):
+            return _Inner(True, 1, 1, 1, value)
     ls = backtracking(phi, energy, slope, step=1.0)
     if not ls.ok:
         with torch.no_grad():
             params.copy_(start)
         closure()
-    return _Inner(ls.ok, 1, ls.evaluations + (0 if ls.ok else 1), ls.evaluations, ls.value)
+    return _Inner(ls.ok, 1, ls.evaluations + extra + (0 if ls.ok else 1), ls.evaluations + extra, ls.value)
 
 
 def contact_cycle(history: list[torch.Tensor], loaded: torch.Tensor, x_max: float, floor: float,
@@ -254,7 +273,7 @@ def solve(problem: QuasistaticProblem, optimizer, config: SolverConfig, coordina
                 hessian = coords.newton_inverse(problem, shift)
             else:
                 hessian = problem.exact_hessian(coords.directions(), coords.reduction()).factorize(params, shift=shift)
-            step = _newton_step(hessian, coords, closure, float(total))
+            step = _newton_step(hessian, coords, closure, float(total), settled=moved <= fixed_tol)
             out.outer_iterations += 1
             out.iterations += step.iterations
             out.evaluations += step.evaluations

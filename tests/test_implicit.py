@@ -102,6 +102,36 @@ def test_the_adjoint_takes_a_few_products_and_differs_from_the_frozen_hessian(mi
     assert eq.stats.smallest_eigenvalue > 0
 
 
+@pytest.mark.parametrize("rotate", [False, True])
+def test_rigid_modes_gradient_matches_finite_differences_in_the_held_chart(rotate):
+    """[solver] translate (and rotate): the unknowns (w, tau[, phi]) and the bordered Hessian.  The minimal scene
+    translating along z (and turning about x through its centroid) without the tangential friction, whose
+    reference is the start shape: full solves warm-started at X* in the chart held there (normals and mode
+    fields held) differ from the implicit gradient by less than TOL."""
+    data = minimal_data()
+    data["effects"].pop("tangential")
+    data["solver"].update(method="newton", coordinates="normal", translate=[0.0, 0.0, 1.0], rotate=[1.0, 0.0, 0.0] if rotate else None)
+    run = tm.build(tm.Scene.from_dict(data))
+    names = ["bending.mu_bend", "volume.mu_vol", "pull.mu_pull", "push.mu_push", "obstacles.points"]
+    settings = tight(run)  # reached with the round-off rule of Newton's line search (solver.ROUNDOFF_ULPS) only
+    eq = Equilibrium(run.problem, settings, names)
+    assert eq.coordinates.modes == (2 if rotate else 1)
+    values = [f64(82.0), f64(1e-5), f64(0.05), f64(10.0), run.obstacles.points.clone()]
+    x0 = run.membrane.control_points.detach().clone()
+    c = loading(x0.shape, 3)
+    theta = [v.clone().requires_grad_(True) for v in values]
+    x = eq(theta, x0)
+    grads = torch.autograd.grad((c * x).sum(), theta)
+    assert 1 <= eq.stats.adjoint_products <= 20 and eq.stats.smallest_eigenvalue > 0
+    held = Equilibrium(run.problem, settings, names, hold_chart=True)
+    errors = check_against_differences(eq, held, values, grads, c, x.detach().clone())
+    for name, (implicit, fd) in errors.items():
+        assert abs(fd) > 1e-8, name
+        assert relative_error(implicit, fd) <= TOL, (name, implicit, fd)
+    coords = held.coordinates  # the modes carry part of the response: the last difference's solve moved them
+    assert float(coords.u[-coords.modes:].abs().max()) > 1e-6
+
+
 @pytest.fixture(scope="module")
 def tube():
     """The tube scene at n = 9 (normal coordinates, 24 tethered anchors), the obstacle pushed to z = 20 nm."""

@@ -22,6 +22,26 @@ from .errors import EquilibriumError
 DENSE_LIMIT = 4000  # unknowns up to which the eigenvalues come from a dense eigensolver
 
 
+def bordered(approx):
+    """The Hessian in u = (w, u_M) with rigid modes as one HessianApproximation (n + K, n + K):
+
+        [[A, B], [B^T, K]],     A = P + U U^T in w,  (B, K) = approx.modes,
+
+    the border and corner already holding the low-rank shares (QuasistaticProblem.exact_hessian), so the
+    low rank of the whole is U padded with K zero rows.  ``approx`` without modes is returned as it is.
+    """
+    if approx.modes is None:
+        return approx
+    border, corner = (t.detach().cpu().double().numpy() for t in approx.modes)
+    matrix = scipy.sparse.bmat([[approx.matrix, scipy.sparse.csc_matrix(border)],
+                                [scipy.sparse.csc_matrix(border.T), scipy.sparse.csc_matrix(0.5 * (corner + corner.T))]],
+                               format="csc")
+    low = approx.low_rank
+    if low is not None:
+        low = np.vstack([low, np.zeros((corner.shape[0], low.shape[1]))])
+    return type(approx)(matrix, low, definite=approx.definite)
+
+
 def hessian_extremes(approx) -> tuple[float, float]:
     """(smallest, largest) eigenvalue of P + U U^T (HessianApproximation in the unknowns)."""
     mat, u = approx.matrix, approx.low_rank

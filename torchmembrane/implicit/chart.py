@@ -1,15 +1,19 @@
-"""The chart of the implicit gradient: normal displacements from a base held for a whole solve.
+"""The chart of the implicit gradient: normal displacements (and rigid modes) from a base held for a whole solve.
 
 The solver re-bases its normal coordinates at every outer iteration (simulation.coordinates), so it
 lands on a point where V(X)^T dE/dX = 0 with the normals V of the point itself; which point of that
 set it reaches depends on its path, wherever dE/dX keeps a tangential part.  The implicit gradient
-differentiates the equilibrium in the chart X = X* + V* u with V* held at X*, a smooth function of
-theta.  :class:`HeldNormalCoordinates` solves in such a chart (its base is the shape at construction),
-so that central finite differences of full solves warm-started at X* measure the same derivative.
+differentiates the equilibrium in the chart X = X* + V* u (+ M* u_M, the rigid modes' fields M* at
+X*, with ``[solver] translate``) with V* and M* held at X*, a smooth function of theta.
+:class:`HeldNormalCoordinates` and :class:`HeldTranslatingNormalCoordinates` solve in such a chart
+(its base is the shape at construction), so that central finite differences of full solves
+warm-started at X* measure the same derivative.
 """
 from __future__ import annotations
 
-from ..simulation.coordinates import ControlPointCoordinates, NormalCoordinates
+import torch
+
+from ..simulation.coordinates import ControlPointCoordinates, NormalCoordinates, TranslatingNormalCoordinates
 
 
 class HeldNormalCoordinates(NormalCoordinates):
@@ -25,8 +29,32 @@ class HeldNormalCoordinates(NormalCoordinates):
             super().rebase()
 
 
+class HeldTranslatingNormalCoordinates(TranslatingNormalCoordinates):
+    """TranslatingNormalCoordinates whose base, normals and mode fields are those at construction."""
+
+    def __init__(self, membrane, direction, rotation_axis=None, rotation_centre: str = "centroid"):
+        super().__init__(membrane, direction, rotation_axis, rotation_centre)
+        self._held = True
+
+    def rebase(self) -> None:
+        """Only at construction: afterwards the chart is held (u is kept)."""
+        if not getattr(self, "_held", False):
+            super().rebase()
+
+
 def held_coordinates(problem, settings):
     """The solver's unknowns over ``problem``'s current shape, in a chart held there."""
+    if settings.translate is not None:
+        return HeldTranslatingNormalCoordinates(problem.membrane, settings.translate, settings.rotate,
+                                                settings.rotate_about)
     if settings.coordinates == "normal":
         return HeldNormalCoordinates(problem.membrane)
     return ControlPointCoordinates(problem.membrane)
+
+
+def mode_fields(coordinates) -> torch.Tensor | None:
+    """(K, C, 3) the rigid modes' fields M of the unknowns at their base (C-order), or None without modes."""
+    if not isinstance(coordinates, TranslatingNormalCoordinates):
+        return None
+    fields = coordinates.rigid_fields
+    return fields.detach().reshape(fields.shape[0], -1, 3)

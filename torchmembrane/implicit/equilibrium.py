@@ -13,7 +13,9 @@ through the references a solve sets at its start, such as the tangential frictio
 
 What is held.  The unknowns are the solver's (``settings.coordinates``) at X*: the control points
 themselves, or their displacements along the normals at X* (the chart X = X* + V u, V held at X*),
-so with normal coordinates dX*/dtheta = V du/dtheta is the derivative in that chart.  The frozen
+so with normal coordinates dX*/dtheta = V du/dtheta is the derivative in that chart.  With rigid modes
+(``[solver] translate``, ``rotate``) the chart is X = X* + V u + M u_M, the modes' fields M held at X*
+too, and the Hessian the bordered [[A, B], [B^T, K]] of the Newton solver (adjoint.bordered).  The frozen
 shape M* and the contact points s* are not held: the derivative is that of the fixed point.  The
 references of the solve (the friction's r_ref, the start shape) depend on ``start``; the mesh and
 conformal regularities' reference (the initial shape) and everything a process changes between the steps
@@ -34,11 +36,11 @@ import torch
 
 from ..simulation.loop import _reset
 from ..simulation.solver import make_coordinates, make_optimizer, solve
-from .chart import held_coordinates
-from .adjoint import check_definite, solve_adjoint
+from .chart import held_coordinates, mode_fields
+from .adjoint import bordered, check_definite, solve_adjoint
 from .errors import EquilibriumError
 from .parameters import Binding
-from .residual import Linearization
+from .residual import Linearization, project
 
 PRECONDITIONER_SHIFT = 1e-12  # the least shift of the exact Hessian's LU (relative to its mean diagonal)
 
@@ -84,8 +86,6 @@ class Equilibrium:
 
     def __init__(self, problem, settings, names, optimizer=None, *, branch_tol: float = 1e-6,
                  definite_tol: float = 1e-10, rtol: float = 1e-10, check: bool = True, hold_chart: bool = False):
-        if settings.translate is not None:
-            raise NotImplementedError("the implicit gradient does not take rigid modes ([solver] translate) yet")
         self.problem, self.settings = problem, settings
         self.binding = Binding(problem, names)
         self.names = self.binding.names
@@ -168,15 +168,16 @@ class Equilibrium:
         try:
             self._restore_step(step)
             self.stats.branch_distance = self.check_branches()
-            coords = make_coordinates(problem, self.settings)  # the chart at X* (normals at X*)
-            directions, reduction = coords.directions(), coords.reduction()
-            hessian = problem.exact_hessian(directions, reduction)
+            coords = make_coordinates(problem, self.settings)  # the chart at X* (normals and mode fields at X*)
+            directions, reduction, modes = coords.directions(), coords.reduction(), mode_fields(coords)
+            hessian = bordered(problem.exact_hessian(directions, reduction, modes=modes))
             if self.check:
                 self.stats.smallest_eigenvalue, self.stats.largest_eigenvalue = check_definite(hessian, self.definite_tol)
             precondition = hessian.factorize(step.x_star, shift=PRECONDITIONER_SHIFT)
-            lin = Linearization(problem, directions, self.binding, step.values, step.x_prev if carry else None)
+            lin = Linearization(problem, directions, self.binding, step.values, step.x_prev if carry else None,
+                                modes=modes)
             self.stats.residual = float(lin.residual.detach().abs().max())
-            rhs = torch.einsum("jc,jkc->jk", grad_x.reshape(-1, 3), directions).reshape(-1)
+            rhs = project(grad_x, directions, modes)
             lam, self.stats.adjoint_products = solve_adjoint(lin.transpose_product, rhs, precondition, self.rtol)
             theta, prev = lin.parameter_products(lam)
         finally:

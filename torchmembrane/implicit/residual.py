@@ -1,9 +1,10 @@
 """The residual of the fixed point at an equilibrium, with its graph kept for the adjoint's products.
 
-At an equilibrium X* of a quasistatic solve the unknowns u (X = X* + V u, V the solver's directions
-held at X*: e_x, e_y, e_z per control point, or its normal) satisfy
+At an equilibrium X* of a quasistatic solve the unknowns u (X = X* + V u + M u_M, V the solver's
+directions held at X*: e_x, e_y, e_z per control point, or its normal; M the rigid modes' fields at X*
+with ``[solver] translate``, (K, C, 3), else none) satisfy
 
-    R(u; theta, X_prev) = V^T dE/dX_cur (X_cur; M*(X), s*(X), ref(X_prev), theta) = 0   at u = 0,
+    R(u; theta, X_prev) = [V^T; M^T] dE/dX_cur (X_cur; M*(X), s*(X), ref(X_prev), theta) = 0   at u = 0,
 
 with X_cur = X = X* + V u: the energy is differentiated in the current shape alone, and then the
 frozen shape M* (Pull, Volume), the contact points s* (contacts.contact_shift) and the solve's
@@ -56,15 +57,22 @@ class Linearization:
         binding: the parameters (parameters.Binding).
         values: their values at the solve (tensors, detached here).
         x_prev: (C1, C2, 3) the shape at the start of the solve, or None to hold the references.
+        modes: (K, C, 3) the rigid modes' fields M at X* (chart.mode_fields), or None; their K unknowns
+            come last in u.
     """
 
-    def __init__(self, problem, directions: torch.Tensor, binding, values, x_prev: torch.Tensor | None = None):
+    def __init__(self, problem, directions: torch.Tensor, binding, values, x_prev: torch.Tensor | None = None,
+                 modes: torch.Tensor | None = None):
         self.problem = problem
         x_star = problem.membrane.control_points.detach()
         c, m = directions.shape[:2]
         self.directions = directions.detach()
-        self.u = torch.zeros(c * m, dtype=x_star.dtype, device=x_star.device, requires_grad=True)
-        x = x_star + torch.einsum("jk,jkc->jc", self.u.view(c, m), self.directions).view_as(x_star)
+        self.modes = None if modes is None else modes.detach()
+        k = 0 if modes is None else modes.shape[0]
+        self.u = torch.zeros(c * m + k, dtype=x_star.dtype, device=x_star.device, requires_grad=True)
+        x = x_star + torch.einsum("jk,jkc->jc", self.u[:c * m].view(c, m), self.directions).view_as(x_star)
+        if k:
+            x = x + torch.einsum("k,kjc->jc", self.u[c * m:], self.modes).view_as(x_star)
         x_cur, x_frz = x.clone(), x.clone()  # two nodes: R differentiates the energy in x_cur alone
         self.theta = [v.detach().clone().requires_grad_(True) for v in values]
         self.x_prev = None if x_prev is None else x_prev.detach().clone().requires_grad_(True)
@@ -75,7 +83,7 @@ class Linearization:
             if not refs:
                 self.x_prev = None  # nothing of the start shape enters the equilibrium
             grad = frozen_state_gradient(problem, x_cur, x_frz, refs)
-        self.residual = torch.einsum("jc,jkc->jk", grad.reshape(-1, 3), self.directions).reshape(-1)  # (n,)
+        self.residual = project(grad, self.directions, self.modes)  # (n,)
 
     @property
     def size(self) -> int:
@@ -92,6 +100,15 @@ class Linearization:
         grads = torch.autograd.grad(self.residual, inputs, v, retain_graph=True, allow_unused=True)
         theta = list(grads[:len(self.theta)])
         return theta, (grads[-1] if self.x_prev is not None else None)
+
+
+def project(grad: torch.Tensor, directions: torch.Tensor, modes: torch.Tensor | None = None) -> torch.Tensor:
+    """(C m + K,) the components of a gradient in X (C1, C2, 3) along the unknowns: V^T g, then M^T g."""
+    g = grad.reshape(-1, 3)
+    out = torch.einsum("jc,jkc->jk", g, directions).reshape(-1)
+    if modes is None:
+        return out
+    return torch.cat([out, torch.einsum("jc,kjc->k", g, modes)])
 
 
 def start_references(problem, x_prev: torch.Tensor) -> dict:

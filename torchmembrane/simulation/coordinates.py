@@ -215,6 +215,11 @@ class TranslatingNormalCoordinates(NormalCoordinates):
             out.append(arm / arm.square().sum(-1).mean().sqrt())
         return torch.stack(out)
 
+    @property
+    def rigid_fields(self) -> torch.Tensor:
+        """(modes, n1 - 1, n2 + 2, 3) the mode fields M at the base, as the unknowns move X (fields() there)."""
+        return self._fields
+
     @torch.no_grad()
     def rebase(self) -> None:
         self.base.copy_(self.membrane.control_points)

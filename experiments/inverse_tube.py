@@ -48,8 +48,10 @@ Writes DIR/summary.json (kappa_true, sigma_true, kappa_fit, sigma_fit in pN nm a
 the largest relative difference between the implicit gradient and central differences of full
 trajectories at the start; gradient_cost, one gradient's wall time over one forward trajectory's;
 loss_at_truth; rel_std_per_nm, the relative standard errors of kappa and sigma that 1 nm of noise on the
-radii and s_F of noise on the forces give the fit, from the implicit Jacobian at the fit; wall_time in s; the loss history, the
-measured and fitted curves) and DIR/inverse_tube.png.
+radii and s_F of noise on the forces give the fit, from the implicit Jacobian at the fit;
+rel_std_per_nm_windowed, the same fit's if the radii's noise were shared as their windows overlap
+(standard_errors: levels 1 nm apart under 3 nm windows are one measurement, not two); wall_time in s;
+the loss history, the measured and fitted curves) and DIR/inverse_tube.png.
 """
 from __future__ import annotations
 
@@ -61,6 +63,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import scipy.linalg
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -256,22 +259,48 @@ def check_gradient(model: TubeModel, measured, start, step: float = 1e-3) -> tup
     return worst, cost
 
 
-def standard_errors(model: TubeModel, kappa: float, sigma: float,
-                    force_sigma: float = FORCE_SIGMA) -> tuple[float, float]:
-    """(std of ln kappa, std of ln sigma) that independent noise of 1 nm on every radius and of ``force_sigma`` on
-    every force gives the fit, linearized at (kappa, sigma): with W = diag(1 / s_i^2) the loss's weights (the
-    same s_i as the noise), cov = (J^T W J)^-1, J the implicit Jacobian of the observations in
-    (ln kappa, ln sigma) (one backward pass per observation)."""
+def observation_jacobian(model: TubeModel, kappa: float, sigma: float) -> tuple[np.ndarray, int]:
+    """(J (K + J_r, 2), K): the implicit Jacobian of the observations (forces, then radii) in (ln kappa, ln sigma)
+    at (kappa, sigma), one backward pass per observation; K the number of forces."""
     theta = [torch.tensor(v, dtype=torch.float64, requires_grad=True) for v in (kappa, sigma)]
     forces, radii = model.observe(model.trajectory(*theta))
     rows = []
     for value in torch.cat([forces, radii]):
         grads = torch.autograd.grad(value, theta, retain_graph=True)
         rows.append([float(g * t.detach()) for g, t in zip(grads, theta)])  # d/d ln theta = theta d/d theta
-    jac = np.asarray(rows)  # (K + J, 2)
-    weights = np.r_[np.full(len(forces), force_sigma ** -2.0), np.ones(len(radii))]
-    cov = np.linalg.inv(jac.T @ (weights[:, None] * jac))
-    return tuple(float(v) for v in np.sqrt(np.diag(cov)))
+    return np.asarray(rows), len(forces)
+
+
+def window_correlation(model: TubeModel) -> np.ndarray:
+    """(J_r, J_r) the correlation of the radii's noise if it came from white noise along z averaged by the
+    levels' windows: exp(-(z_i - z_j)^2 / (4 w^2)) within one height's profile (the same image), 0 across
+    heights (different frames)."""
+    blocks = []
+    for k in model.profiled:
+        z = np.asarray(LEVELS) * model.heights[k]
+        blocks.append(np.exp(-((z[:, None] - z[None, :]) ** 2) / (4 * WINDOW ** 2)))
+    return scipy.linalg.block_diag(*blocks)
+
+
+def standard_errors(model: TubeModel, kappa: float, sigma: float, force_sigma: float = FORCE_SIGMA,
+                    jacobian=None) -> dict:
+    """The relative standard errors (std of ln kappa, std of ln sigma) of the fit, linearized at (kappa, sigma),
+    with W = diag(1 / s_i^2) the loss's weights (1 nm for a radius, ``force_sigma`` for a force):
+
+    * ``"independent"``: noise of s_i on every observation, independent (the example's noise):
+      cov = (J^T W J)^-1;
+    * ``"windowed"``: the same fit if the radii's noise (1 nm each) were correlated as their windows overlap
+      (window_correlation, C): the sandwich cov = A^-1 J^T W C W J A^-1, A = J^T W J.  Levels closer than
+      the windows' width share their noise, so counting them as independent overstates what they say.
+    """
+    jac, k = observation_jacobian(model, kappa, sigma) if jacobian is None else jacobian
+    weights = np.r_[np.full(k, force_sigma ** -2.0), np.ones(len(jac) - k)]
+    a_inv = np.linalg.inv(jac.T @ (weights[:, None] * jac))
+    noise = scipy.linalg.block_diag(np.eye(k) * force_sigma ** 2, window_correlation(model))
+    wj = weights[:, None] * jac
+    sandwich = a_inv @ (wj.T @ noise @ wj) @ a_inv
+    return {"independent": tuple(float(v) for v in np.sqrt(np.diag(a_inv))),
+            "windowed": tuple(float(v) for v in np.sqrt(np.diag(sandwich)))}
 
 
 def figure(path: Path, model: TubeModel, measured, fitted, start_curves, history, unknowns: str) -> None:
@@ -361,16 +390,18 @@ def main(argv=None) -> dict:
     with torch.no_grad():
         fitted = model.observe(model.trajectory(torch.tensor(result["kappa"], dtype=torch.float64),
                                                 torch.tensor(result["sigma"], dtype=torch.float64)))
-    spread = standard_errors(model, result["kappa"], result["sigma"], args.force_sigma)
+    errors = standard_errors(model, result["kappa"], result["sigma"], args.force_sigma)
+    spread, windowed = errors["independent"], errors["windowed"]
     print(f"1 nm of noise on the radii and {args.force_sigma:g} pN on the forces give the fit a relative standard "
-          f"error of {spread[0]:.3f} in kappa and "
-          f"{spread[1]:.3f} in sigma")
+          f"error of {spread[0]:.3f} in kappa and {spread[1]:.3f} in sigma; {windowed[0]:.3f} and {windowed[1]:.3f} "
+          "if the radii's noise were correlated through their windows")
     summary = {
         "kappa_true": KAPPA, "sigma_true": SIGMA, "kappa_fit": result["kappa"], "sigma_fit": result["sigma"],
         "kappa_rel_error": abs(result["kappa"] / KAPPA - 1), "sigma_rel_error": abs(result["sigma"] / SIGMA - 1),
         "fd_rel_error": fd_error, "gradient_cost": cost,
         "gradient_cost_fit": float(np.median(result["costs"])), "loss_at_truth": loss_at_truth,
         "rel_std_per_nm": {"kappa": spread[0], "sigma": spread[1]},
+        "rel_std_per_nm_windowed": {"kappa": windowed[0], "sigma": windowed[1]},
         "n": args.n, "heights": args.heights, "noise": args.noise, "force_noise": args.force_noise,
         "force_sigma": args.force_sigma, "seed": args.seed, "unknowns": args.unknowns,
         "profiles": args.profiles, "start": {"kappa": start[0], "sigma": start[1]},

@@ -4,6 +4,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import trimesh
 
@@ -152,7 +153,7 @@ def test_inverse_tube_recovers_kappa_and_sigma(tmp_path):
                     "--heights", "10", "20", "--max-iter", "12"], check=True, capture_output=True, timeout=600)
     summary = json.loads((out / "summary.json").read_text())
     for key in ("kappa_true", "sigma_true", "kappa_fit", "sigma_fit", "fd_rel_error", "gradient_cost", "wall_time",
-                "loss_history", "loss_at_truth", "rel_std_per_nm"):
+                "loss_history", "loss_at_truth", "rel_std_per_nm", "rel_std_per_nm_windowed"):
         assert key in summary, key
     assert summary["unknowns"] == "control_points"
     assert summary["loss_at_truth"] < 1e-10 * summary["loss_history"][0]["loss"]
@@ -161,6 +162,29 @@ def test_inverse_tube_recovers_kappa_and_sigma(tmp_path):
     assert summary["fd_rel_error"] <= 1e-5
     assert summary["loss_history"][-1]["loss"] < 1e-6 * summary["loss_history"][0]["loss"]
     assert matplotlib.image.imread(out / "inverse_tube.png").shape[0] > 100
+
+
+def test_the_inverse_tube_s_windowed_noise_shares_the_overlapping_levels_noise(load_script):
+    """window_correlation: exp(-dz^2 / 4w^2) within a height's profile, nothing across heights; standard_errors
+    from a given Jacobian: the windowed (sandwich) errors equal the independent ones where the levels lie far
+    apart, and exceed them where the windows overlap (levels 1 nm apart at 3 nm windows read one noise)."""
+    from types import SimpleNamespace
+
+    tube = load_script("experiments/inverse_tube.py")
+    j = len(tube.LEVELS)
+    low = SimpleNamespace(heights=[10.0, 20.0], profiled=[0, 1])
+    corr = tube.window_correlation(low)
+    assert corr.shape == (2 * j, 2 * j) and np.allclose(np.diag(corr), 1.0)
+    dz = (tube.LEVELS[1] - tube.LEVELS[0]) * 10.0
+    assert corr[0, 1] == pytest.approx(np.exp(-dz ** 2 / (4 * tube.WINDOW ** 2)), rel=1e-12)
+    assert np.all(corr[:j, j:] == 0.0)  # different frames, independent noise
+    # two forces, then radii that all read one combination of the parameters, as a smooth profile does
+    rows = np.vstack([[[1.0, 1.0], [2.0, 1.0]], np.tile([1.0, -1.0], (2 * j, 1))])
+    far = tube.standard_errors(SimpleNamespace(heights=[1e4, 2e4], profiled=[0, 1]), 1.0, 1.0, 0.1,
+                               jacobian=(rows, 2))
+    assert np.allclose(far["windowed"], far["independent"], rtol=1e-9)
+    near = tube.standard_errors(low, 1.0, 1.0, 0.1, jacobian=(rows, 2))
+    assert np.all(np.asarray(near["windowed"]) > np.asarray(near["independent"]))
 
 
 def test_tube_regularity_solves_the_inverse_tube_scene_at_one_height(load_script, capsys):

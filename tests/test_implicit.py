@@ -129,7 +129,7 @@ def test_rigid_modes_gradient_matches_finite_differences_in_the_held_chart(rotat
         assert abs(fd) > 1e-8, name
         assert relative_error(implicit, fd) <= TOL, (name, implicit, fd)
     coords = held.coordinates  # the modes carry part of the response: the last difference's solve moved them
-    assert float(coords.u[-coords.modes:].abs().max()) > 1e-6
+    assert float(coords.u.detach()[-coords.modes:].abs().max()) > 1e-6
 
 
 @pytest.fixture(scope="module")

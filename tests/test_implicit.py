@@ -1,7 +1,8 @@
 """The implicit gradient of an equilibrium (torchmembrane.implicit) against central finite differences of
 full solves, for every parameter kind, on the minimal scene and a small tube (normal unknowns in a held
-chart, and free control points against the ordinary solver); its refusals (an indefinite Hessian, a
-contact at a tether's cap) and the gradient of a trajectory."""
+chart, and free control points against the ordinary solver), with rigid modes on the minimal scene and, against
+the residual's local roots, on the lamellipodium; its refusals (an indefinite Hessian, a contact at a tether's
+cap) and the gradient of a trajectory."""
 from __future__ import annotations
 
 import sys
@@ -11,7 +12,7 @@ import pytest
 import torch
 
 import torchmembrane as tm
-from torchmembrane.implicit import Equilibrium, EquilibriumError, directional_difference, trajectory
+from torchmembrane.implicit import Equilibrium, EquilibriumError, directional_difference, local_root, trajectory
 from torchmembrane.implicit.adjoint import hessian_extremes
 from torchmembrane.implicit.finite_difference import relative_error
 from torchmembrane.simulation.coordinates import ControlPointCoordinates
@@ -130,6 +131,43 @@ def test_rigid_modes_gradient_matches_finite_differences_in_the_held_chart(rotat
         assert relative_error(implicit, fd) <= TOL, (name, implicit, fd)
     coords = held.coordinates  # the modes carry part of the response: the last difference's solve moved them
     assert float(coords.u.detach()[-coords.modes:].abs().max()) > 1e-6
+
+
+def test_the_lamellipodium_gradient_matches_differences_of_the_residual_s_local_roots():
+    """The shipped lamellipodium on a coarse grid (7 x 13, 24 ends) after one step: a translation and a rotation
+    about the front, the coupled growth, tethers, the leading edge's terms.  Full solves cannot check its
+    gradient (docs/implicit.md: in the held chart the fixed point is unstable and a solve from X* ends 84 nm
+    away; re-based solves land on path-dependent points), but the local roots of the exact residual can
+    (implicit.local_root, Newton's method with the frozen state re-frozen at every iterate)."""
+    import tomllib
+
+    data = tomllib.loads((ROOT / "experiments" / "scenes" / "lamellipodium.toml").read_text())
+    data["membrane"].update(n1=7, n2=13)
+    data["filaments"]["count"] = 24
+    data["time"]["t_end"] = 0.2
+    data["output"].update(figures=False, tensorboard=False)
+    run = tm.build(tm.Scene.from_dict(data))
+    tm.Simulation(run, t_end=0.2).step()
+    names = ["bending.mu_bend", "pull.mu_pull", "obstacles.points"]
+    values = [f64(82.0), f64(0.05), run.obstacles.points.clone()]
+    eq = Equilibrium(run.problem, tight(run), names)
+    assert eq.coordinates.modes == 2  # the shipped scene translates and turns
+    x0 = run.membrane.control_points.detach().clone()
+    c = loading(x0.shape, 4)
+    theta = [v.clone().requires_grad_(True) for v in values]
+    x = eq(theta, x0)
+    grads = torch.autograd.grad((c * x).sum(), theta)
+    x_star = x.detach().clone()
+    # X* is the root at the solve's values, within what its residual allows: |R| / lambda_min of H_frozen
+    gap = float((local_root(eq, values, x_star) - x_star).abs().max())
+    assert gap <= eq.stats.residual / eq.stats.smallest_eigenvalue
+    for i, name in enumerate(names):
+        d = [torch.zeros_like(v) for v in values]
+        d[i] = direction_of(values[i])
+        h = STEP * (float(values[i]) if values[i].dim() == 0 else 1.0)
+        fd = directional_difference(lambda v: float((c * local_root(eq, v, x_star)).sum()), values, d, h)
+        implicit = float((grads[i] * d[i]).sum())
+        assert abs(fd) > 1e-8 and relative_error(implicit, fd) <= TOL, (name, implicit, fd)
 
 
 @pytest.fixture(scope="module")

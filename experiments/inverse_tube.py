@@ -321,7 +321,9 @@ def figure(path: Path, model: TubeModel, measured, fitted, start_curves, history
         ax.plot(levels, measured[1][part].numpy(), "ko", label="measured" if first else None)
         ax.plot(levels, start_curves[1][part].numpy(), "C1--", label="start" if first else None)
         ax.plot(levels, fitted[1][part].numpy(), "C0-", label="fit" if first else None)
-    heights = ", ".join(f"{model.heights[k]:g}" for k in model.profiled)
+    profiled = [model.heights[k] for k in model.profiled]
+    heights = (", ".join(f"{h:g}" for h in profiled) if len(profiled) <= 5  # a longer list overruns the title
+               else f"{len(profiled)} heights, {profiled[0]:g}-{profiled[-1]:g}")
     ax.set(xlabel="level z (nm)", ylabel="radius R (nm)", title=f"radius profiles at z = {heights} nm")
     ax.legend()
     ax = fig.add_subplot(1, 3, 3)

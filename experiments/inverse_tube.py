@@ -18,7 +18,8 @@ to 5e-9 of the force scale) at a hidden kappa = 82 pN nm and sigma = 0.02 pN/nm,
       R_kj = int rho K(z - z_kj) dA / int K(z - z_kj) dA,
   plus, with ``--noise``, Gaussian noise of that many nm on every R_kj.  A pulling experiment films
   the tube as it rises; the profiles of the lower heights are what pins sigma under noise (the last
-  profile alone leaves it 10 % off at 1 nm of noise, docs/model.md);
+  profile alone leaves it 10 % off at 1 nm of noise, docs/model.md), and more heights are more frames
+  (``--heights`` 10 to 40 every 2.5 nm: sigma's standard error 2.3 % at 1 nm, against 4.0 % for four);
 * with ``--force-noise``, Gaussian noise of that many pN on every F_k.
 
 The fit starts 30 % off (kappa 1.3 kappa_true, sigma 0.7 sigma_true) and minimizes

@@ -327,7 +327,7 @@ def test_a_settled_newton_step_whose_decrease_is_round_off_is_judged_by_the_grad
         value = offset + 0.5 * ((x - target) ** 2).sum()
         value.backward()
         moved = not torch.equal(x.detach(), start)
-        return float(value) + (rise * math.ulp(offset) if moved else 0.0), {}
+        return float(value.detach()) + (rise * math.ulp(offset) if moved else 0.0), {}
 
     def newton(scale=1.0, rise=1.0, settled=True):
         with torch.no_grad():

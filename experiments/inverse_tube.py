@@ -296,9 +296,9 @@ def standard_errors(model: TubeModel, kappa: float, sigma: float, force_sigma: f
     """
     jac, k = observation_jacobian(model, kappa, sigma) if jacobian is None else jacobian
     weights = np.r_[np.full(k, force_sigma ** -2.0), np.ones(len(jac) - k)]
-    a_inv = np.linalg.inv(jac.T @ (weights[:, None] * jac))
-    noise = scipy.linalg.block_diag(np.eye(k) * force_sigma ** 2, window_correlation(model))
     wj = weights[:, None] * jac
+    a_inv = np.linalg.inv(jac.T @ wj)
+    noise = scipy.linalg.block_diag(np.eye(k) * force_sigma ** 2, window_correlation(model))
     sandwich = a_inv @ (wj.T @ noise @ wj) @ a_inv
     return {"independent": tuple(float(v) for v in np.sqrt(np.diag(a_inv))),
             "windowed": tuple(float(v) for v in np.sqrt(np.diag(sandwich)))}

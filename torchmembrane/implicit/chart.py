@@ -16,30 +16,25 @@ import torch
 from ..simulation.coordinates import ControlPointCoordinates, NormalCoordinates, TranslatingNormalCoordinates
 
 
-class HeldNormalCoordinates(NormalCoordinates):
+class _Held:
+    """Coordinates whose base (normals, mode fields) is the shape at construction: never re-based afterwards."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)  # which bases them once
+        self._held = True
+
+    def rebase(self) -> None:
+        """Only at construction: afterwards the chart is held (the unknowns are kept)."""
+        if not getattr(self, "_held", False):
+            super().rebase()
+
+
+class HeldNormalCoordinates(_Held, NormalCoordinates):
     """NormalCoordinates whose base and normals are those of the shape at construction, never re-based."""
 
-    def __init__(self, membrane):
-        super().__init__(membrane)
-        self._held = True
 
-    def rebase(self) -> None:
-        """Only at construction: afterwards the chart is held (w is kept)."""
-        if not getattr(self, "_held", False):
-            super().rebase()
-
-
-class HeldTranslatingNormalCoordinates(TranslatingNormalCoordinates):
+class HeldTranslatingNormalCoordinates(_Held, TranslatingNormalCoordinates):
     """TranslatingNormalCoordinates whose base, normals and mode fields are those at construction."""
-
-    def __init__(self, membrane, direction, rotation_axis=None, rotation_centre: str = "centroid"):
-        super().__init__(membrane, direction, rotation_axis, rotation_centre)
-        self._held = True
-
-    def rebase(self) -> None:
-        """Only at construction: afterwards the chart is held (u is kept)."""
-        if not getattr(self, "_held", False):
-            super().rebase()
 
 
 def held_coordinates(problem, settings):

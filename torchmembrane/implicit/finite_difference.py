@@ -8,8 +8,9 @@ import torch
 
 from ..simulation.solver import make_coordinates
 from .chart import mode_fields
+from .equilibrium import _restore, _snapshot  # the backward pass's own snapshot of the problem
 from .errors import EquilibriumError
-from .residual import frozen_state_gradient, project
+from .residual import chart_point, frozen_state_gradient, project
 
 
 def directional_difference(loss: Callable[[list], float], values: list, direction: list, step: float) -> float:
@@ -44,8 +45,6 @@ def local_root(equilibrium, values, x_star: torch.Tensor, tol: float = 1e-10, ma
     solve's references (the friction's) are those the problem holds; its state is restored afterwards.
     EquilibriumError ("not_converged") if |R|_inf stays above ``tol`` (pN) after ``max_steps``.
     """
-    from .equilibrium import _restore, _snapshot  # the backward pass's own snapshot
-
     problem, binding = equilibrium.problem, equilibrium.binding
     saved = _snapshot(problem, binding)
     try:
@@ -55,22 +54,15 @@ def local_root(equilibrium, values, x_star: torch.Tensor, tol: float = 1e-10, ma
             problem.membrane.control_points.copy_(x_star)
         coords = make_coordinates(problem, equilibrium.settings)  # V and M at X*
         directions, modes = coords.directions().detach(), mode_fields(coords)
-        per_point = directions.shape[0] * directions.shape[1]
-
-        def shape(u: torch.Tensor) -> torch.Tensor:
-            x = x_star + torch.einsum("jk,jkc->jc", u[:per_point].view(directions.shape[:2]), directions).view_as(x_star)
-            if modes is not None:
-                x = x + torch.einsum("k,kjc->jc", u[per_point:], modes).view_as(x_star)
-            return x
-
-        u = torch.zeros(per_point + (0 if modes is None else modes.shape[0]), dtype=x_star.dtype, device=x_star.device)
+        size = directions.shape[0] * directions.shape[1] + (0 if modes is None else modes.shape[0])
+        u = torch.zeros(size, dtype=x_star.dtype, device=x_star.device)
         for _ in range(max_steps + 1):
             with torch.no_grad():
-                problem.membrane.control_points.copy_(shape(u))
+                problem.membrane.control_points.copy_(chart_point(x_star, u, directions, modes))
             problem.freeze()  # M* and s* at X(u): the residual is exact there
             with torch.enable_grad():
                 w = u.clone().requires_grad_(True)
-                x = shape(w)
+                x = chart_point(x_star, w, directions, modes)
                 r = project(frozen_state_gradient(problem, x.clone(), x.clone(), {}), directions, modes)
                 if float(r.detach().abs().max()) <= tol:
                     return x.detach()

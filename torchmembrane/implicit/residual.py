@@ -70,9 +70,7 @@ class Linearization:
         self.modes = None if modes is None else modes.detach()
         k = 0 if modes is None else modes.shape[0]
         self.u = torch.zeros(c * m + k, dtype=x_star.dtype, device=x_star.device, requires_grad=True)
-        x = x_star + torch.einsum("jk,jkc->jc", self.u[:c * m].view(c, m), self.directions).view_as(x_star)
-        if k:
-            x = x + torch.einsum("k,kjc->jc", self.u[c * m:], self.modes).view_as(x_star)
+        x = chart_point(x_star, self.u, self.directions, self.modes)
         x_cur, x_frz = x.clone(), x.clone()  # two nodes: R differentiates the energy in x_cur alone
         self.theta = [v.detach().clone().requires_grad_(True) for v in values]
         self.x_prev = None if x_prev is None else x_prev.detach().clone().requires_grad_(True)
@@ -100,6 +98,16 @@ class Linearization:
         grads = torch.autograd.grad(self.residual, inputs, v, retain_graph=True, allow_unused=True)
         theta = list(grads[:len(self.theta)])
         return theta, (grads[-1] if self.x_prev is not None else None)
+
+
+def chart_point(x_star: torch.Tensor, u: torch.Tensor, directions: torch.Tensor,
+                modes: torch.Tensor | None = None) -> torch.Tensor:
+    """X = X* + V u_w + M u_M (C1, C2, 3) for u (C m + K,): the chart at X* that :func:`project` is the adjoint of."""
+    per_point = directions.shape[0] * directions.shape[1]
+    x = x_star + torch.einsum("jk,jkc->jc", u[:per_point].view(directions.shape[:2]), directions).view_as(x_star)
+    if modes is not None:
+        x = x + torch.einsum("k,kjc->jc", u[per_point:], modes).view_as(x_star)
+    return x
 
 
 def project(grad: torch.Tensor, directions: torch.Tensor, modes: torch.Tensor | None = None) -> torch.Tensor:

@@ -169,11 +169,11 @@ def _newton_step(apply, coords, closure, energy: float, settled: bool = False) -
             params.copy_(start + t * d.view_as(params))
         return float(closure()[0])
 
-    extra = 0
-    if settled and -slope <= ROUNDOFF_ULPS * math.ulp(abs(energy)):  # round-off: the gradient judges the step
+    extra, noise = 0, ROUNDOFF_ULPS * math.ulp(abs(energy))
+    if settled and -slope <= noise:  # the decrease is round-off: the gradient judges the step
         value, extra = phi(1.0), 1
         grad = params.grad
-        if (math.isfinite(value) and value <= energy + ROUNDOFF_ULPS * math.ulp(abs(energy)) and grad is not None
+        if (math.isfinite(value) and value <= energy + noise and grad is not None
                 and float(grad.abs().max()) <= 0.5 * float(g.abs().max())):
             return _Inner(True, 1, 1, 1, value)
     ls = backtracking(phi, energy, slope, step=1.0)

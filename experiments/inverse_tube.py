@@ -3,6 +3,7 @@
     python experiments/inverse_tube.py --out DIR [--n 9] [--heights 10 20 30 40] [--noise 0]
                                        [--max-iter 20] [--seed 0] [--unknowns control_points]
                                        [--profiles every] [--force-sigma 0.1] [--force-noise 0]
+                                       [--errors-only]
 
 The "measurement": the tube scene with free xyz control points (experiments/tube_probe.py,
 ``tube_scene(..., unknowns="control_points")``: a 500 x 500 nm sheet under tension, 24 tethered
@@ -350,6 +351,8 @@ def main(argv=None) -> dict:
                              "measurement and fit in held charts")
     parser.add_argument("--profiles", choices=("every", "last"), default="every",
                         help="the radius profile at every height, or at the last only")
+    parser.add_argument("--errors-only", action="store_true",
+                        help="no fit: the standard errors of this design at the hidden values (DIR/errors.json)")
     args = parser.parse_args(argv)
     if args.n < 5:
         parser.error(f"--n must be at least 5, got {args.n}")
@@ -376,6 +379,18 @@ def main(argv=None) -> dict:
         model.set_references(*start)
         with torch.no_grad():
             forces, radii = model.observe(model.trajectory(*hidden))
+    if args.errors_only:  # a design's standard errors, independent and windowed, without fitting
+        errors = standard_errors(model, KAPPA, SIGMA, args.force_sigma)
+        report = {"heights": args.heights, "n": args.n, "force_sigma": args.force_sigma,
+                  "rel_std_per_nm": dict(zip(("kappa", "sigma"), errors["independent"])),
+                  "rel_std_per_nm_windowed": dict(zip(("kappa", "sigma"), errors["windowed"])),
+                  "wall_time": time.perf_counter() - begin}
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / "errors.json").write_text(json.dumps(report, indent=1))
+        print(f"at the hidden values, {len(args.heights)} heights: standard errors {errors['independent'][0]:.4f} "
+              f"(kappa), {errors['independent'][1]:.4f} (sigma); windowed {errors['windowed'][0]:.4f}, "
+              f"{errors['windowed'][1]:.4f}; wrote {args.out / 'errors.json'}")
+        return report
     generator = torch.Generator().manual_seed(args.seed)
     noise = torch.randn(radii.shape, generator=generator, dtype=torch.float64)
     force_noise = torch.randn(forces.shape, generator=generator, dtype=torch.float64)

@@ -187,6 +187,21 @@ def test_the_inverse_tube_s_windowed_noise_shares_the_overlapping_levels_noise(l
     assert np.all(np.asarray(near["windowed"]) > np.asarray(near["independent"]))
 
 
+def test_inverse_tube_errors_only_reports_a_design_without_fitting(tmp_path, load_script):
+    """--errors-only: the design's standard errors at the hidden values in DIR/errors.json, no fit (no summary);
+    the windowed errors above the independent ones, as the profiles' levels overlap."""
+    import json
+
+    out = tmp_path / "design"
+    report = load_script("experiments/inverse_tube.py").main(["--out", str(out), "--heights", "10", "20",
+                                                               "--errors-only"])
+    saved = json.loads((out / "errors.json").read_text())
+    assert not (out / "summary.json").exists()
+    assert saved["rel_std_per_nm"] == report["rel_std_per_nm"] and saved["heights"] == [10.0, 20.0]
+    for name in ("kappa", "sigma"):
+        assert 0 < saved["rel_std_per_nm"][name] < saved["rel_std_per_nm_windowed"][name]
+
+
 def test_tube_regularity_solves_the_inverse_tube_scene_at_one_height(load_script, capsys):
     """experiments/tube_regularity.py at 10 nm: the conformal regularity (0.1 pN/nm) and the mesh regularity at a
     smaller weight (0.03 pN/nm) give forces within 1 % (both near their limit of zero weight), the

@@ -47,7 +47,8 @@ def minimal(rotate: bool):
     return run, names, values
 
 
-def lamellipodium():
+def lamellipodium_run():
+    """The shipped lamellipodium on a 7 x 13 grid with 24 ends, after its first step (tests/test_implicit.py too)."""
     data = tomllib.loads((ROOT / "experiments" / "scenes" / "lamellipodium.toml").read_text())
     data["membrane"].update(n1=7, n2=13)
     data["filaments"]["count"] = 24
@@ -55,8 +56,12 @@ def lamellipodium():
     data["output"].update(figures=False, tensorboard=False)
     run = tm.build(tm.Scene.from_dict(data))
     tm.Simulation(run, t_end=0.2).step()
+    return run
+
+
+def lamellipodium():
     names = ["bending.mu_bend", "pull.mu_pull", "rear.mu_rear", "area.mu_area", "obstacles.points"]
-    return run, names, [82.0, 0.05, 100.0, 1e-3, None]
+    return lamellipodium_run(), names, [82.0, 0.05, 100.0, 1e-3, None]
 
 
 def check(run, names, numbers, reference: str) -> list[dict]:

@@ -139,15 +139,9 @@ def test_the_lamellipodium_gradient_matches_differences_of_the_residual_s_local_
     gradient (docs/implicit.md: in the held chart the fixed point is unstable and a solve from X* ends 84 nm
     away; re-based solves land on path-dependent points), but the local roots of the exact residual can
     (implicit.local_root, Newton's method with the frozen state re-frozen at every iterate)."""
-    import tomllib
+    from implicit_rigid_check import lamellipodium_run
 
-    data = tomllib.loads((ROOT / "experiments" / "scenes" / "lamellipodium.toml").read_text())
-    data["membrane"].update(n1=7, n2=13)
-    data["filaments"]["count"] = 24
-    data["time"]["t_end"] = 0.2
-    data["output"].update(figures=False, tensorboard=False)
-    run = tm.build(tm.Scene.from_dict(data))
-    tm.Simulation(run, t_end=0.2).step()
+    run = lamellipodium_run()
     names = ["bending.mu_bend", "pull.mu_pull", "obstacles.points"]
     values = [f64(82.0), f64(0.05), run.obstacles.points.clone()]
     eq = Equilibrium(run.problem, tight(run), names)

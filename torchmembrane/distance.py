@@ -351,7 +351,10 @@ def signed_distance(membrane, points: torch.Tensor, method: str = "grid", geomet
     if not on_edge.any():
         return plane
     norm = torch.linalg.vector_norm(torch.where(on_edge[:, None], e, torch.ones_like(e)), dim=-1)
-    euclid = torch.where(norm.detach() > 0, torch.sign(plane.detach()) * norm, plane)  # at e = 0 the plane's gradient
+    # at e ~ 0 (the obstacle on the surface, within the edge test's 1e-12 L2) the plane's gradient: |e| there is
+    # round-off whose direction is noise, and sign(plane) = 0 would zero the gradient (seen on an AVX2 CPU,
+    # |e| = 9e-16 nm along y at an obstacle on the rear edge)
+    euclid = torch.where(norm.detach() > 1e-12 * L2, torch.sign(plane.detach()) * norm, plane)
     return torch.where(on_edge, euclid, plane)
 
 

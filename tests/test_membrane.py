@@ -190,7 +190,9 @@ def test_public_derivatives_match_the_sparse_backend():
     assert d.shape == (6, mem.num_points, 3)
     assert (d - d_ref).abs().max() < 1e-12
     first = mem.derivatives(second_order=False)
-    assert first.shape == (3, mem.num_points, 3) and torch.equal(first, d[:3])
+    # the same products to round-off, not bit for bit: a batched matmul with half the rows may take another
+    # BLAS kernel (4e-16 of 99 on an AMD EPYC with AVX2; equal on the machines before)
+    assert first.shape == (3, mem.num_points, 3) and (first - d[:3]).abs().max() <= 1e-15 * d.abs().max()
     assert (ref.derivatives(second_order=False) - first).abs().max() < 1e-12
     assert torch.equal(mem.basis.derivatives(mem.periodic_part()), d)
     # the product is the basis applied to Y: compare with the scipy matrix

@@ -5,6 +5,7 @@ the residual's local roots, on the lamellipodium; its refusals (an indefinite He
 cap) and the gradient of a trajectory."""
 from __future__ import annotations
 
+import math
 import sys
 from pathlib import Path
 
@@ -309,11 +310,18 @@ def test_near_a_tether_rupture_the_gradient_is_right_on_one_side_or_refused():
     run = tm.build(tm.Scene.from_dict(tethered_data()))
     names = ["tether.mu_tether", "tether.f_max", "bending.mu_bend"]
     eq = Equilibrium(run.problem, tight(run), names)
+    # the differences' solves to 1e-11 of the force scale: at 1e-9 one that happened to stop just under its
+    # tolerance left 7e-8 in the loss, 3e-5 of the mu_tether derivative at this step (the implicit value
+    # is the same to 1e-13 either way)
+    fd_eq = Equilibrium(run.problem, tight(run, grad_tol=1e-11), names)
     c = loading(run.membrane.control_points.shape, 2)
     with torch.no_grad():
         engaged = eq([f64(0.5), f64(50.0), f64(82.0)])  # F_max far above the spring's force: the tether holds
     d = float(run.problem.distances().detach()[1])
     assert d > 0.05  # the tether is stretched
+    # two solves at round-off agree to an ulp or so of the loss, not bit for bit (on the released branch, where
+    # the derivative is 0, the differences gave 1 ulp over the step): a difference quotient's floor, 16 ulps
+    roundoff = 16 * math.ulp(abs(float((c * engaged).sum()))) / (STEP * 0.5)
     outcomes = {}
     for gap in (0.05, 1e-8, -0.05):
         values = [f64(0.5), f64(0.5 * (d + gap)), f64(82.0)]
@@ -327,11 +335,11 @@ def test_near_a_tether_rupture_the_gradient_is_right_on_one_side_or_refused():
             continue
         outcomes[gap] = "engaged" if float(grads[0]) != 0.0 else "released"
         assert float(grads[1]) == 0.0  # on either branch the equilibrium does not read F_max
-        errors = check_against_differences(eq, eq, values, grads, c, engaged)
+        errors = check_against_differences(eq, fd_eq, values, grads, c, engaged)
         for name in ("tether.mu_tether", "bending.mu_bend"):
             implicit, fd = errors[name]
-            assert abs(implicit - fd) <= TOL * max(abs(fd), 1e-3 * abs(errors["bending.mu_bend"][1])), \
-                (gap, name, implicit, fd)
+            bound = max(TOL * max(abs(fd), 1e-3 * abs(errors["bending.mu_bend"][1])), roundoff)
+            assert abs(implicit - fd) <= bound, (gap, name, implicit, fd, bound)
     assert outcomes[0.05] == "engaged" and outcomes[1e-8] == "refused" and outcomes[-0.05] == "released"
 
 

@@ -68,22 +68,40 @@ class TangentialFriction(nn.Module):
         return f"mu_tan={self.mu_tan}"
 
 
+def determinant(g: torch.Tensor) -> torch.Tensor:
+    """det g (...) of 2 x 2 matrices g (..., 2, 2), in closed form."""
+    return g[..., 0, 0] * g[..., 1, 1] - g[..., 0, 1] * g[..., 1, 0]
+
+
+def adjugate_trace(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """tr(adj(a) b) (...) of 2 x 2 matrices (..., 2, 2): det(a) tr(a^-1 b), symmetric in a and b.
+
+    With adj(a) = [[a22, -a12], [-a21, a11]]: a22 b11 + a11 b22 - a12 b21 - a21 b12.  Six products
+    instead of a batched 2 x 2 solve, which cost a third of a re-parametrization's evaluation
+    (its forward and backward) at the section 4 size.
+    """
+    return (a[..., 1, 1] * b[..., 0, 0] + a[..., 0, 0] * b[..., 1, 1]
+            - a[..., 0, 1] * b[..., 1, 0] - a[..., 1, 0] * b[..., 0, 1])
+
+
 def symmetric_dirichlet_density(g: torch.Tensor, g0: torch.Tensor) -> torch.Tensor:
     """tr(g0^-1 g) + tr(g^-1 g0) - 4 (N,) >= 0, zero iff g = g0; infinite as det g -> 0.
 
     With G = g0^-1 g (eigenvalues l1, l2 > 0, the squared principal stretches) this is
     l1 + l2 + 1/l1 + 1/l2 - 4, the symmetric Dirichlet energy of the map from the reference
     parametrization: it penalizes stretching, compression and shear alike and has no dead
-    zone, unlike the local-area bounds.
+    zone, unlike the local-area bounds.  For 2 x 2 matrices both traces share one numerator,
+    tr(g0^-1 g) = m / det g0 and tr(g^-1 g0) = m / det g with m = tr(adj(g0) g) (:func:`adjugate_trace`).
     """
-    return (torch.linalg.solve(g0, g).diagonal(dim1=-2, dim2=-1).sum(-1)
-            + torch.linalg.solve(g, g0).diagonal(dim1=-2, dim2=-1).sum(-1) - 4.0)
+    m = adjugate_trace(g0, g)
+    return m / determinant(g0) + m / determinant(g) - 4.0
 
 
 def _log_area_ratio_and_trace(g: torch.Tensor, g0: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """ln J = ln sqrt(det g / det g0) and tr(g0^-1 g), each (N,), for metrics g, g0 (N, 2, 2)."""
-    log_j = 0.5 * (torch.logdet(g) - torch.logdet(g0))
-    return log_j, torch.linalg.solve(g0, g).diagonal(dim1=-2, dim2=-1).sum(-1)
+    det0 = determinant(g0)
+    log_j = 0.5 * (torch.log(determinant(g)) - torch.log(det0))
+    return log_j, adjugate_trace(g0, g) / det0
 
 
 def conformal_distortion_density(g: torch.Tensor, g0: torch.Tensor) -> torch.Tensor:

@@ -125,6 +125,58 @@ def test_the_rear_share_holds_only_the_length_weights(stepped):
     assert exact_error < 0.01 * float((gauss_newton - reference).abs().max())  # far closer than the old blocks
 
 
+@pytest.mark.parametrize("direction", [None, (0.0, 0.8, 0.6)])
+def test_the_point_gram_is_the_autograd_hessian_of_its_penalty(direction):
+    """sum_k w_k (r(s_k) . d)^2 / 2 (one direction, the Kronecker path) or sum_k w_k |r(s_k)|^2 / 2 (isotropic):
+    their Hessians in the control points, by autograd, and by the per-point path of point_gram."""
+    from torchmembrane.geometry.basis import point_basis
+    from torchmembrane.optim.preconditioner import isotropic_point_gram, point_gram
+
+    mem = perturbed_membrane(6, 6, amplitude=3.0, seed=3)
+    line = mem.boundary(3)
+    params = line.geometry.params.detach().numpy()
+    weights = np.random.default_rng(2).uniform(0.5, 2.0, len(params))
+    index, phi = point_basis(mem.grid, params)  # (M, 12), (6, M, 12)
+    x0 = mem.control_points.detach().reshape(-1, 3).clone()
+    d = torch.tensor(direction or (0.0, 0.0, 0.0), dtype=torch.float64)
+
+    def penalty(flat):  # r(s_k) = sum_j phi_j(s_k) X_j, up to a constant
+        r = (torch.as_tensor(phi[0])[..., None] * flat.reshape(-1, 3)[torch.as_tensor(index)]).sum(1)
+        values = (r * d).sum(-1) ** 2 if direction else (r**2).sum(-1)
+        return 0.5 * (torch.as_tensor(weights) * values).sum()
+
+    reference = torch.autograd.functional.hessian(penalty, x0.reshape(-1)).numpy()
+    if direction is None:
+        mine = isotropic_point_gram(mem.grid, params, weights)
+    else:
+        mine = point_gram(mem.grid, params, weights, np.array(direction))
+        per_point = point_gram(mem.grid, params, weights, np.tile(direction, (len(params), 1)))
+        assert np.allclose(mine.toarray(), per_point.toarray(), rtol=0, atol=1e-12 * np.abs(reference).max())
+    assert np.allclose(mine.toarray(), reference, rtol=0, atol=1e-12 * np.abs(reference).max())
+
+
+def test_identity_element_matrices_sum_the_points_blocks_of_each_element():
+    """Phi^T H Phi summed over an element's points, against reduced_blocks with identity directions; with
+    quantities = 3 for blocks that vanish beyond (r, r_1, r_2)."""
+    from torchmembrane.optim.hessian import element_points, identity_element_matrices, reduced_blocks
+
+    mem = perturbed_membrane(5, 5, amplitude=2.0, seed=4)
+    order, phi, index = element_points(mem.basis)
+    n, p = phi.shape[1], mem.basis.points_per_triangle
+    gen = torch.Generator().manual_seed(5)
+    a = torch.randn(n, 18, 18, generator=gen, dtype=torch.float64)
+    blocks = a + a.transpose(1, 2)
+    eye = torch.eye(3, dtype=torch.float64).expand(mem.grid.num_control, 3, 3)
+    expected = reduced_blocks(phi, index, blocks, eye).reshape(-1, p, 36, 36).sum(1)
+    assert torch.allclose(identity_element_matrices(blocks, phi, p), expected, rtol=0, atol=1e-12)
+    first = torch.zeros_like(blocks)
+    first[:, :9, :9] = blocks[:, :9, :9]
+    expected = reduced_blocks(phi, index, first, eye).reshape(-1, p, 36, 36).sum(1)
+    assert torch.allclose(identity_element_matrices(first, phi, p, quantities=3), expected, rtol=0, atol=1e-12)
+    assert not torch.allclose(identity_element_matrices(blocks, phi, p, quantities=3),
+                              identity_element_matrices(blocks, phi, p), rtol=0, atol=1e-6)
+
+
 def test_definite_lu_shifts_an_indefinite_matrix_until_its_pivots_are_positive():
     rng = np.random.default_rng(0)
     a = rng.standard_normal((30, 30))

@@ -102,18 +102,22 @@ def assemble(index: torch.Tensor, matrices: torch.Tensor, m: int, n: int, keep: 
         (values, (rows.reshape(-1).cpu().numpy(), cols.reshape(-1).cpu().numpy())), shape=(n, n)).tocsc()
 
 
-def identity_element_matrices(blocks: torch.Tensor, phi: torch.Tensor, points_per_triangle: int) -> torch.Tensor:
+def identity_element_matrices(blocks: torch.Tensor, phi: torch.Tensor, points_per_triangle: int,
+                              quantities: int = 6) -> torch.Tensor:
     """(2E, 36, 36) sum over each element's points of Phi^T H Phi for free control points (Phi = phi kron I).
 
     ``blocks`` (N, 18, 18) and ``phi`` (6, N, 12) in element order (:func:`element_points`).  The
     basis at the p-th point of every element of one orientation is the same, so the two contractions
     run as large products: T = sum_d phi_d H, then sum_(p, f) T phi_f.  The same as
     ``reduced_blocks`` with identity directions, summed per element, in about half the time.
+    ``quantities``: only the first k of (r, r_1, r_2, r_11, r_12, r_22) enter (the blocks vanish
+    beyond 3 k): a density of r and the first fundamental form (the re-parametrization's) has
+    k = 3, and its contractions cost a quarter of the full ones.
     """
-    p = points_per_triangle
+    p, k = points_per_triangle, quantities
     e = blocks.shape[0] // (2 * p)
-    h = blocks.reshape(2, e, p, 6, 3, 6, 3)
-    f = phi.reshape(6, 2, e, p, 12)[:, :, 0].permute(1, 2, 0, 3)  # (2, P, 6, 12)
+    h = blocks[:, :3 * k, :3 * k].reshape(2, e, p, k, 3, k, 3)
+    f = phi[:k].reshape(k, 2, e, p, 12)[:, :, 0].permute(1, 2, 0, 3)  # (2, P, k, 12)
     t = torch.einsum("opdk,oepdafb->oepkafb", f, h)
     return torch.einsum("oepkafb,opfl->oekalb", t, f).reshape(2 * e, 36, 36)
 

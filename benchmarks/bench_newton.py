@@ -1,6 +1,6 @@
 """Newton with the exact sparse Hessian against the preconditioned L-BFGS, per quasistatic step.
 
-    python benchmarks/bench_newton.py [--threads 1] [--t-end 0.5] [--quick]
+    python benchmarks/bench_newton.py [--threads 1] [--t-end 0.5] [--quick] [--methods lbfgs newton] [--no-scaling]
 
 Two tables from one run:
 
@@ -16,7 +16,12 @@ Two tables from one run:
 
 Each part's time is measured by wrapping the function that does it; a part called inside
 another (the re-parametrization's own factorization) counts for the outer one, so the
-parts do not overlap and "rest" is the step's wall time minus them.
+parts do not overlap and "rest" is the step's wall time minus them.  One nested part is
+shown beside its owner: the re-parametrization's Hessian (its exact preconditioner).
+
+``--methods newton --no-scaling --t-end 3`` times the whole shipped scene alone; run from
+another checkout's root with ``PYTHONPATH`` set to it, the same script times that code
+(the parts it wraps exist in both), so two commits can run side by side, one core each.
 """
 from __future__ import annotations
 
@@ -29,6 +34,8 @@ def main(argv=None) -> None:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--t-end", type=float, default=0.5)
     parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--methods", nargs="+", choices=("lbfgs", "newton"), default=["lbfgs", "newton"])
+    parser.add_argument("--no-scaling", action="store_true", help="skip the table against resolution")
     args = parser.parse_args(argv)
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ[var] = str(args.threads)
@@ -50,11 +57,11 @@ def main(argv=None) -> None:
     calls = defaultdict(int)  # outermost calls of each part
     active = []  # the timed calls in progress: only the outermost one counts
 
-    def timed(owner, name, label):
+    def timed(owner, name, label, nested=False):
         original = getattr(owner, name)
 
         def wrapper(*a, **k):
-            if active:
+            if active and not nested:
                 return original(*a, **k)
             active.append(label)
             start = time.perf_counter()
@@ -72,6 +79,7 @@ def main(argv=None) -> None:
     timed(P, "exact_hessian", "Hessian")
     timed(P, "hessian", "Hessian")
     timed(preconditioner.HessianApproximation, "factorize", "factorization")
+    timed(remesh.Reparametrizer, "exact_preconditioner", "its Hessian", nested=True)
     timed(remesh.Reparametrizer, "step", "re-parametrization")
     timed(P, "contacts", "distances")
     from torchmembrane.effects import push
@@ -88,12 +96,12 @@ def main(argv=None) -> None:
     parts = ["evaluations", "Hessian", "factorization", "re-parametrization", "predictor", "distances"]
     print(f"Section 4 scene, {base['membrane']['n1']} x {base['membrane']['n2']}, relaxation and steps to "
           f"t = {t_end:g} s; per step (s), the relaxation included as one step:\n")
-    print("| method | steps | wall / step (s) | / lbfgs | evaluations / step | outer iterations / step | "
-          + " | ".join(parts) + " | rest | Hessian builds / step | per build (ms) | converged "
-          "| energy at the end (pN nm) |")
+    print("| method | steps | wall / step (s) | / " + args.methods[0] + " | evaluations / step | outer iterations / step | "
+          + " | ".join(p if p != "re-parametrization" else "re-parametrization (its Hessian)" for p in parts)
+          + " | rest | Hessian builds / step | per build (ms) | converged | energy at the end (pN nm) |")
     print("|---" * (11 + len(parts)) + "|")
     reference = None
-    for method in ("lbfgs", "newton"):
+    for method in args.methods:
         run = build(Scene.from_dict(configured(base, method)))
         sim = Simulation(run, t_end=t_end)
         clock.clear()
@@ -108,10 +116,13 @@ def main(argv=None) -> None:
         reference = reference or per
         print(f"| {method} | {n} | {per:.3f} | {per / reference:.2f} | "
               f"{sum(r.evaluations for r in records) / n:.1f} | {sum(r.outer_iterations for r in records) / n:.1f} | "
-              + " | ".join(f"{spent[k] / n:.3f}" for k in parts)
+              + " | ".join(f"{spent[k] / n:.3f}" + (f" ({clock['its Hessian'] / n:.3f})" if k == "re-parametrization"
+                                                     else "") for k in parts)
               + f" | {rest / n:.3f} | {calls['Hessian'] / n:.1f} | {1e3 * clock['Hessian'] / max(calls['Hessian'], 1):.0f} "
               f"| {sum(r.converged for r in records)}/{n} | {records[-1].energy:.4f} |")
 
+    if args.no_scaling:
+        return
     print("\nOne Newton step (the 0.1 s step after the relaxation) against resolution:\n")
     print("| n1 x n2 | unknowns | step (s) | evaluations | Hessian (s) | evaluations (s) | re-parametrization (s) |")
     print("|---|---|---|---|---|---|---|")

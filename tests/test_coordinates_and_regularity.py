@@ -396,3 +396,19 @@ def test_scene_obstacle_f_max_reaches_the_tether():
     base["obstacles"][1]["f_max"] = -1.0
     with pytest.raises(SceneError, match=r"obstacles\[1\]\.f_max"):
         Scene.from_dict(base)
+
+
+def test_the_two_by_two_closed_forms_equal_torch_linalg():
+    """determinant, adjugate_trace and solve against torch.linalg on random (non-symmetric) 2 x 2 batches."""
+    from torchmembrane.geometry import two_by_two
+
+    gen = torch.Generator().manual_seed(11)
+    a = torch.randn(50, 2, 2, generator=gen, dtype=torch.float64) + 3 * torch.eye(2, dtype=torch.float64)
+    b = torch.randn(50, 2, 2, generator=gen, dtype=torch.float64)
+    rhs = torch.randn(50, 2, generator=gen, dtype=torch.float64)
+    torch.testing.assert_close(two_by_two.determinant(a), torch.linalg.det(a), rtol=1e-13, atol=1e-13)
+    torch.testing.assert_close(two_by_two.adjugate_trace(a, b),
+                               torch.linalg.det(a) * torch.linalg.solve(a, b).diagonal(dim1=-2, dim2=-1).sum(-1),
+                               rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(two_by_two.solve(a, rhs[:, 0], rhs[:, 1]), torch.linalg.solve(a, rhs),
+                               rtol=1e-12, atol=1e-12)

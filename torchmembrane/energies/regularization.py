@@ -22,6 +22,7 @@ from torch import nn
 
 from .. import _checks
 from ..geometry.surface import Geometry
+from ..geometry.two_by_two import adjugate_trace, determinant
 from .base import EnergyInputs, geometry_of, integrate
 
 
@@ -66,22 +67,6 @@ class TangentialFriction(nn.Module):
 
     def extra_repr(self) -> str:
         return f"mu_tan={self.mu_tan}"
-
-
-def determinant(g: torch.Tensor) -> torch.Tensor:
-    """det g (...) of 2 x 2 matrices g (..., 2, 2), in closed form."""
-    return g[..., 0, 0] * g[..., 1, 1] - g[..., 0, 1] * g[..., 1, 0]
-
-
-def adjugate_trace(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """tr(adj(a) b) (...) of 2 x 2 matrices (..., 2, 2): det(a) tr(a^-1 b), symmetric in a and b.
-
-    With adj(a) = [[a22, -a12], [-a21, a11]]: a22 b11 + a11 b22 - a12 b21 - a21 b12.  Six products
-    instead of a batched 2 x 2 solve, which cost a third of a re-parametrization's evaluation
-    (its forward and backward) at the section 4 size.
-    """
-    return (a[..., 1, 1] * b[..., 0, 0] + a[..., 0, 0] * b[..., 1, 1]
-            - a[..., 0, 1] * b[..., 1, 0] - a[..., 1, 0] * b[..., 0, 1])
 
 
 def symmetric_dirichlet_density(g: torch.Tensor, g0: torch.Tensor) -> torch.Tensor:

@@ -122,7 +122,7 @@ def isotropic_point_gram(grid, params: np.ndarray, weights: np.ndarray) -> scipy
     """Sparse (3C, 3C) sum_k w_k (phi_k phi_k^T) kron I: the Hessian of sum_k w_k |r(s_k) - r0_k|^2 / 2.
 
     One scalar Gram matrix, then its Kronecker product with I: nine times fewer entries to sort than
-    the three axes' :func:`point_gram` summed (19 ms to 2 ms a re-parametrization at the section 4 size).
+    the three axes' :func:`point_gram` summed (36 to 4-9 ms a re-parametrization at the section 4 size).
     """
     from ..geometry.basis import point_basis
 

@@ -45,7 +45,8 @@ from torch import nn
 
 from ..energies.base import integrate
 from ..energies.boundary import edge_hold_penalty
-from ..energies.regularization import MeshRegularity, area_shear_density, determinant, symmetric_dirichlet_density
+from ..energies.regularization import MeshRegularity, area_shear_density, symmetric_dirichlet_density
+from ..geometry import two_by_two
 from ..geometry.surface import Geometry
 from ..membrane import Membrane
 from ..optim import PreconditionedLBFGS
@@ -63,10 +64,7 @@ def surface_offset(points: torch.Tensor, old: Geometry) -> torch.Tensor:
     e = d . n - 1/2 delta^T b delta with d = points - r_old(s) and delta = a^-1 (r_1 . d, r_2 . d).
     """
     d = points - old.points
-    t1, t2 = (d * old.r1).sum(-1), (d * old.r2).sum(-1)
-    a = old.metric  # delta = adj(a) (t1, t2) / det a, the 2 x 2 inverse in closed form
-    delta = torch.stack([a[:, 1, 1] * t1 - a[:, 0, 1] * t2, a[:, 0, 0] * t2 - a[:, 1, 0] * t1], -1) \
-        / determinant(a)[:, None]  # (N, 2)
+    delta = two_by_two.solve(old.metric, (d * old.r1).sum(-1), (d * old.r2).sum(-1))  # (N, 2)
     curved = (delta[:, :, None] * old.second_form * delta[:, None, :]).sum((-2, -1))
     return (d * old.normals).sum(-1) - 0.5 * curved
 

@@ -197,7 +197,10 @@ def assert_tube_errors(errors: dict) -> None:
 
 def test_the_tube_gradient_matches_finite_differences_in_the_held_chart(tube):
     run, eq, settings, values, grads, c, x_star = tube
-    held = Equilibrium(run.problem, settings, eq.names, hold_chart=True)  # full solves from X*, chart held there
+    # full solves from X*, chart held there, to 1e-11: at the forward's 5e-9 a solve may stop anywhere within its
+    # tolerance along the soft modes, 5e-6 of the loss and 2e-5 of the obstacle's derivative (a change of the
+    # Newton Hessian at round-off moved one such stop); at 1e-11 the differences agree with the implicit 1e-9
+    held = Equilibrium(run.problem, tight(run, grad_tol=1e-11), eq.names, hold_chart=True)
     errors = check_against_differences(eq, held, values, grads, c, x_star)
     assert_tube_errors(errors)
 

@@ -177,6 +177,45 @@ def test_identity_element_matrices_sum_the_points_blocks_of_each_element():
                               identity_element_matrices(blocks, phi, p), rtol=0, atol=1e-6)
 
 
+@pytest.mark.parametrize("m", [1, 3])
+def test_element_matrices_equal_the_reduced_blocks_summed_over_each_element(m):
+    """StructuredBlocks.element_matrices against reduced_blocks of the dense blocks (result()): random W, C,
+    identity places (one diagonal, one mirrored pair) and cross-product places, directions per control point;
+    and the section 4 densities (surface_hessian) on a curved sheet."""
+    from torchmembrane.optim.closed_form import StructuredBlocks, surface_hessian
+    from torchmembrane.optim.hessian import element_points, reduced_blocks
+
+    mem = perturbed_membrane(5, 5, amplitude=2.0, seed=4)
+    order, phi, index = element_points(mem.basis)
+    n, p = phi.shape[1], mem.basis.points_per_triangle
+    gen = torch.Generator().manual_seed(6)
+    rand = lambda *shape: torch.randn(*shape, generator=gen, dtype=torch.float64)  # noqa: E731
+    directions = rand(mem.grid.num_control, m, 3)
+    blocks = StructuredBlocks(torch.zeros(6, n, 3, dtype=torch.float64), 4)
+    blocks.w[:, :, :, :3] = rand(n, 6, 3, 3)  # columns filled at several slots, one column left empty
+    c = rand(n, 4, 4)
+    blocks.c += c + c.transpose(1, 2)
+    blocks.identity(1, 1, rand(n))
+    blocks.identity(2, 4, rand(n))
+    blocks.skew(1, 3, rand(n, 3))
+    blocks.skew(5, 2, rand(n, 3))
+
+    def expected(b):
+        return reduced_blocks(phi, index, b.result(), directions).reshape(-1, p, 12 * m, 12 * m).sum(1)
+
+    reference = expected(blocks)
+    assert torch.allclose(blocks.element_matrices(phi, index, directions, p), reference, rtol=0,
+                          atol=1e-12 * float(reference.abs().max()))
+    blocks.skews[(3, 1)] = -blocks.skews[(3, 1)]  # a mirror that is not S(-y): the element path reads (1, 3) alone
+    assert not torch.allclose(expected(blocks), reference, rtol=0, atol=1e-6)
+    surface = surface_hessian(full_derivatives(mem)[:, order], mem.basis.param_weights[order], 82.0,
+                              rand(n), rand(n))
+    reference = expected(surface)
+    assert float(reference.abs().max()) > 1.0
+    assert torch.allclose(surface.element_matrices(phi, index, directions, p), reference, rtol=0,
+                          atol=1e-12 * float(reference.abs().max()))
+
+
 def test_definite_lu_shifts_an_indefinite_matrix_until_its_pivots_are_positive():
     rng = np.random.default_rng(0)
     a = rng.standard_normal((30, 30))

@@ -34,21 +34,23 @@ def _levi_civita(like: torch.Tensor) -> torch.Tensor:
     return eps
 
 
-class _Blocks:
+class StructuredBlocks:
     """Builds sum W C W^T + structured 3 x 3 blocks, the form every Hessian here takes.
 
     W (N, 18, r) holds gradients as columns, C (N, r, r) their symmetric coefficients; the
     blocks are identity or cross-product matrices at a few (slot, slot) places, kept apart
-    (a dict of (N, 3, 3) blocks and one of (N,) identity coefficients) and added into the
-    (N, 18, 18) result in place: a dense (slot, slot, point) buffer, mostly zeros, and its
-    transposed copy cost half of a build at the section 4 size.
+    (a dict of (N,) identity coefficients and one of (N, 3) axial vectors y, the block
+    S(y) with x^T S(y) z = y . (x x z)) and added into the (N, 18, 18) result in place: a
+    dense (slot, slot, point) buffer, mostly zeros, and its transposed copy cost half of a
+    build at the section 4 size.  :meth:`element_matrices` maps them to the unknowns without
+    the (N, 18, 18) blocks.
     """
 
     def __init__(self, derivs: torch.Tensor, rank: int):
         n = derivs.shape[1]
         self.w = derivs.new_zeros((n, 6, 3, rank))
         self.c = derivs.new_zeros((n, rank, rank))
-        self.blocks: dict[tuple[int, int], torch.Tensor] = {}  # (slot, slot) -> (N, 3, 3)
+        self.skews: dict[tuple[int, int], torch.Tensor] = {}  # (slot, slot) -> (N, 3): S(y) there
         self.scalars: dict[tuple[int, int], torch.Tensor] = {}  # (slot, slot) -> (N,): that times I
 
     @staticmethod
@@ -61,10 +63,10 @@ class _Blocks:
         if i != j:
             self.c[:, j, i] += x
 
-    def block(self, i: int, j: int, m: torch.Tensor) -> None:
-        """Add the (N, 3, 3) block m at (i, j) and its transpose at (j, i)."""
-        self._add(self.blocks, (i, j), m)
-        self._add(self.blocks, (j, i), m.transpose(1, 2))
+    def skew(self, i: int, j: int, y: torch.Tensor) -> None:
+        """Add S(y) at (i, j) and its transpose S(-y) at (j, i); y (N, 3), x^T S(y) z = y . (x x z)."""
+        self._add(self.skews, (i, j), y)
+        self._add(self.skews, (j, i), -y)
 
     def identity(self, i: int, j: int, x: torch.Tensor) -> None:
         """Add x I at (i, j) (and at (j, i) for i != j)."""
@@ -73,10 +75,12 @@ class _Blocks:
             self._add(self.scalars, (j, i), x)
 
     def result(self) -> torch.Tensor:
+        """The (N, 18, 18) blocks, rows and columns ordered (slot, xyz)."""
         n = self.c.shape[0]
         w = self.w.reshape(n, 18, -1)
         out = torch.bmm(w @ self.c, w.transpose(1, 2))  # (N, 18, 18)
-        blocks = dict(self.blocks)
+        eps3 = _levi_civita(out)
+        blocks = {key: torch.einsum("lmn,Nl->Nmn", eps3, y) for key, y in self.skews.items()}  # S(y)_mn = eps_lmn y_l
         eye = torch.eye(3, dtype=out.dtype, device=out.device)
         for key, x in self.scalars.items():
             self._add(blocks, key, x[:, None, None] * eye)
@@ -87,8 +91,57 @@ class _Blocks:
             out.view(n, 324).index_add_(1, flat, torch.stack(list(blocks.values()), 1).reshape(n, -1))
         return out
 
+    def element_matrices(self, phi: torch.Tensor, index: torch.Tensor, directions: torch.Tensor,
+                         points_per_triangle: int) -> torch.Tensor:
+        """(2E, 12 m, 12 m) the sum over each element's points of Psi^T H Psi, without the blocks H.
 
-def _metric(blocks: _Blocks, derivs: torch.Tensor, cols: tuple[int, int, int, int], scale: torch.Tensor):
+        The same as optim.hessian.reduced_blocks of :meth:`result`, summed per element, for points in
+        element order (optim.hessian.element_points): ``phi`` (6, N, 12), ``index`` (N, 12);
+        ``directions`` (C, m, 3) the unknowns' directions v.  With Psi[(d, c), (k, a)] = phi_{d,k} (v_{k,a})_c:
+
+            Psi^T W C W^T Psi = G C G^T,           G[(k, a), col] = sum_d phi_{d,k} v_{k,a} . W_{d,col},
+            Psi^T (x I at (i, j)) Psi    = x phi_{i,k} phi_{j,l} v_{k,a} . v_{l,b},
+            Psi^T (S(y) at (i, j)) Psi   = phi_{i,k} phi_{j,l} y . (v_{k,a} x v_{l,b}).
+
+        An element's points share their control points, so v . v and v x v are one (12 m, 12 m) table
+        per element; the basis at the p-th point of every element of one orientation is the same, so
+        the sums over points and places of x phi_i phi_j^T and y phi_i phi_j^T are one matrix product
+        per orientation.  A place (i, j) and its mirror (j, i) are taken together (x at both, y and -y).
+        """
+        p, m = points_per_triangle, directions.shape[1]
+        n, r = self.c.shape[0], self.c.shape[1]
+        e, km = n // (2 * p), 12 * m
+        f = phi.reshape(6, 2, e, p, 12)[:, :, 0].repeat_interleave(m, dim=-1)  # (6, 2, P, 12 m): phi_{d,k} at (k, a)
+        v = directions[index[::p]].reshape(2 * e, km, 3)  # v_{k,a} of each element's control points
+        # G = Psi^T W point by point, then G C G^T summed over the element's points as one (12 m, P r) (P r, 12 m) product
+        psi = f.permute(1, 2, 3, 0)[:, None, :, :, :, None] * v.reshape(2, e, 1, km, 1, 3)  # (2, E, P, 12 m, 6, 3)
+        g = torch.bmm(psi.reshape(n, km, 18), self.w.reshape(n, 18, r))  # (N, 12 m, r)
+        gc = (g @ self.c).reshape(2 * e, p, km, r)
+        out = torch.bmm(gc.permute(0, 2, 1, 3).reshape(2 * e, km, p * r),
+                        g.reshape(2 * e, p, km, r).permute(0, 1, 3, 2).reshape(2 * e, p * r, km))
+        for table, mirror in ((self.scalars, 1.0), (self.skews, -1.0)):
+            keys = [key for key in table if key[0] <= key[1]]  # the mirror (j, i) holds x, or -y
+            if not keys:
+                continue
+            tensor = v @ v.transpose(1, 2) if mirror > 0 else _outer_cross(v)  # v . v (2E, 12 m, 12 m), v x v (.., 3)
+            pairs = torch.stack([f[i, :, :, :, None] * f[j, :, :, None, :]
+                                 + (mirror * f[j, :, :, :, None] * f[i, :, :, None, :] if i != j else 0.0)
+                                 for i, j in keys], 2)  # phi_i phi_j^T + its mirror, (2, P, K, 12 m, 12 m)
+            values = torch.stack([table[key] for key in keys], 1).reshape(2, e, p, len(keys), -1)  # x (.., 1), y (.., 3)
+            coef = values.permute(0, 1, 4, 2, 3).reshape(2, -1, p * len(keys))  # (2, E c, P K)
+            summed = (coef @ pairs.reshape(2, p * len(keys), km * km)).reshape(2 * e, -1, km, km)  # (2E, c, ..)
+            out = out + (summed[:, 0] * tensor if mirror > 0 else (summed.permute(0, 2, 3, 1) * tensor).sum(-1))
+        return out
+
+
+def _outer_cross(v: torch.Tensor) -> torch.Tensor:
+    """(B, K, K, 3) the cross products v_k x v_l of the rows of v (B, K, 3)."""
+    i1, i2 = (1, 2, 0), (2, 0, 1)  # (x x z)_c = x_(c+1) z_(c+2) - x_(c+2) z_(c+1)
+    return torch.stack([v[:, :, None, i1[c]] * v[:, None, :, i2[c]] - v[:, :, None, i2[c]] * v[:, None, :, i1[c]]
+                        for c in range(3)], -1)
+
+
+def _metric(blocks: StructuredBlocks, derivs: torch.Tensor, cols: tuple[int, int, int, int], scale: torch.Tensor):
     """Fill the columns g_phi, g_E, g_F, g_G of W and add scale * Hess(phi); returns E, F, G, phi.
 
     Hess(phi) = G H_E + E H_G - 2 F H_F + g_E g_G^T + g_G g_E^T - 2 g_F g_F^T with
@@ -111,7 +164,16 @@ def _metric(blocks: _Blocks, derivs: torch.Tensor, cols: tuple[int, int, int, in
 
 def surface_blocks(derivs: torch.Tensor, weights: torch.Tensor, mu_bend: float = 0.0,
                    slope: torch.Tensor | None = None, curvature: torch.Tensor | None = None) -> torch.Tensor:
-    """(N, 18, 18) Hessians in D of 2 mu_bend H^2 J w + g(J) w at each point, in one pass.
+    """(N, 18, 18) Hessians in D of 2 mu_bend H^2 J w + g(J) w at each point, in one pass (:func:`surface_hessian`)."""
+    return surface_hessian(derivs, weights, mu_bend, slope, curvature).result()
+
+
+def surface_hessian(derivs: torch.Tensor, weights: torch.Tensor, mu_bend: float = 0.0,
+                    slope: torch.Tensor | None = None, curvature: torch.Tensor | None = None) -> StructuredBlocks:
+    """The Hessians in D of 2 mu_bend H^2 J w + g(J) w at each point, as W, C and structured blocks.
+
+    ``.result()`` gives the (N, 18, 18) blocks, ``.element_matrices(...)`` the element matrices in the
+    unknowns without them.
 
     Args:
         derivs: (6, N, 3) D with r_1 = e_x + ... (``membrane._with_affine``); weights: (N,)
@@ -135,7 +197,7 @@ def surface_blocks(derivs: torch.Tensor, weights: torch.Tensor, mu_bend: float =
     """
     a, b = derivs[A], derivs[B]
     bending = mu_bend != 0.0
-    blocks = _Blocks(derivs, 8 if bending else 4)  # columns: gphi, gE, gF, gG [, gN, gT_11, gT_12, gT_22]
+    blocks = StructuredBlocks(derivs, 8 if bending else 4)  # columns: gphi, gE, gF, gG [, gN, gT_11, gT_12, gT_22]
     e, f, g = (a * a).sum(-1), (a * b).sum(-1), (b * b).sum(-1)
     phi = e * g - f**2
     hphi = torch.zeros_like(phi)  # the coefficient of Hphi
@@ -145,7 +207,6 @@ def surface_blocks(derivs: torch.Tensor, weights: torch.Tensor, mu_bend: float =
         hphi = hphi + weights * slope / (2 * jac)
         gphi2 = gphi2 + weights * (curvature / (4 * jac**2) - slope / (4 * jac**3))
     if bending:
-        eps3 = _levi_civita(a)
         cross = torch.linalg.cross(a, b, dim=-1)
         t = [(cross * derivs[slot]).sum(-1) for slot in (P, Q, S)]
         big_n = g * t[0] - 2 * f * t[1] + e * t[2]
@@ -170,16 +231,16 @@ def surface_blocks(derivs: torch.Tensor, weights: torch.Tensor, mu_bend: float =
             w[:, :, :, 4] += coef[:, None, None] * w[:, :, :, col_t] + factor * t[k][:, None, None] * w[:, :, :, col]
             blocks.pair(col, col_t, factor * beta)  # beta (gc_v gT_v^T + gT_v gc_v^T), gc_v = factor g_col
             w_sum = w_sum + (beta * coef)[:, None] * v
-            blocks.block(A, slot, (beta * coef)[:, None, None] * torch.einsum("ijk,nj->nik", eps3, b))
-            blocks.block(B, slot, (beta * coef)[:, None, None] * torch.einsum("ijk,ni->njk", eps3, a))
-        blocks.block(A, B, torch.einsum("ijk,nk->nij", eps3, w_sum))
+            blocks.skew(A, slot, -(beta * coef)[:, None] * b)  # beta c_v HT_v: det(x, b, z) = -b . (x x z)
+            blocks.skew(B, slot, (beta * coef)[:, None] * a)  # det(a, x, z) = a . (x x z)
+        blocks.skew(A, B, w_sum)  # det(x, z, w) = w . (x x z)
         # beta sum_v T_v Hc_v: Hc = H_G (2 I at r_2 r_2), -2 H_F, H_E (2 I at r_1 r_1)
         blocks.identity(B, B, 2 * beta * t[0])
         blocks.identity(A, B, -2 * beta * t[1])
         blocks.identity(A, A, 2 * beta * t[2])
         blocks.pair(4, 4, alpha)
         blocks.pair(4, 0, gamma)
-    return blocks.result()
+    return blocks
 
 
 def bending_blocks(derivs: torch.Tensor, weights: torch.Tensor, mu_bend: float) -> torch.Tensor:
@@ -204,7 +265,7 @@ def metric_blocks(derivs: torch.Tensor, weights: torch.Tensor, first: torch.Tens
     H_E = 2 I at (r_1, r_1), H_F = I at (r_1, r_2) and (r_2, r_1), H_G = 2 I at (r_2, r_2).
     """
     a, b = derivs[A], derivs[B]
-    blocks = _Blocks(derivs, 3)  # columns: gE, gF, gG
+    blocks = StructuredBlocks(derivs, 3)  # columns: gE, gF, gG
     w = blocks.w
     w[:, A, :, 0], w[:, A, :, 1], w[:, B, :, 1], w[:, B, :, 2] = 2 * a, b, a, 2 * b
     blocks.c += weights[:, None, None] * second
@@ -278,8 +339,7 @@ def invariant_blocks(derivs: torch.Tensor, weights: torch.Tensor, first: torch.T
     (r_1, v), eps_ijk r_1i at (r_2, v).
     """
     a, b = derivs[A], derivs[B]
-    eps3 = _levi_civita(a)
-    blocks = _Blocks(derivs, 6)  # columns: gE, gF, gG, gT_11, gT_12, gT_22
+    blocks = StructuredBlocks(derivs, 6)  # columns: gE, gF, gG, gT_11, gT_12, gT_22
     w = blocks.w
     w[:, A, :, 0], w[:, A, :, 1], w[:, B, :, 1], w[:, B, :, 2] = 2 * a, b, a, 2 * b
     cross = torch.linalg.cross(a, b, dim=-1)
@@ -291,9 +351,9 @@ def invariant_blocks(derivs: torch.Tensor, weights: torch.Tensor, first: torch.T
         w[:, B, :, 3 + k] = torch.linalg.cross(v, a, dim=-1)
         w[:, slot, :, 3 + k] = cross
         w_sum = w_sum + c[:, 3 + k, None] * v
-        blocks.block(A, slot, c[:, 3 + k, None, None] * torch.einsum("ijk,nj->nik", eps3, b))
-        blocks.block(B, slot, c[:, 3 + k, None, None] * torch.einsum("ijk,ni->njk", eps3, a))
-    blocks.block(A, B, torch.einsum("ijk,nk->nij", eps3, w_sum))
+        blocks.skew(A, slot, -c[:, 3 + k, None] * b)
+        blocks.skew(B, slot, c[:, 3 + k, None] * a)
+    blocks.skew(A, B, w_sum)
     blocks.c += weights[:, None, None] * second
     blocks.identity(A, A, 2 * c[:, 0])
     blocks.identity(A, B, c[:, 1])
@@ -302,4 +362,5 @@ def invariant_blocks(derivs: torch.Tensor, weights: torch.Tensor, first: torch.T
 
 
 __all__ = ["area_element_blocks", "bending_blocks", "invariant_blocks", "invariant_derivatives", "invariants",
-           "metric_blocks", "metric_derivatives", "scalar_derivatives", "surface_blocks"]
+           "metric_blocks", "metric_derivatives", "scalar_derivatives", "StructuredBlocks", "surface_blocks",
+           "surface_hessian"]

@@ -36,8 +36,9 @@ from ..geometry.basis import PointBasis
 from ..geometry.surface import Geometry, geometry_from_derivatives
 from ..membrane import Membrane
 from ..obstacles import Obstacles
-from ..optim.closed_form import invariant_blocks, invariant_derivatives, invariants, surface_blocks
-from ..optim.hessian import block_hessians, element_points, mode_coupling, point_hessian, reduce_matrix
+from ..optim.closed_form import invariant_blocks, invariant_derivatives, invariants, surface_hessian
+from ..optim.hessian import (assemble, block_hessians, element_index, element_points, mode_coupling, point_hessian,
+                             reduce_matrix)
 from ..optim.preconditioner import HessianApproximation, local_hessian
 
 
@@ -341,25 +342,39 @@ class QuasistaticProblem(nn.Module):
             traced = [t for t in self._local if t not in bending and t not in of_jac and t not in of_q]
             traced_densities = [f for f in densities if f not in of_jac]
             order, phi, index = element_points(basis)
+            group = basis.points_per_triangle
             slope = curvature = None
             if of_jac:
                 jac = torch.linalg.vector_norm(torch.linalg.cross(full[1], full[2], dim=-1), dim=-1)
                 slope, curvature = (sum(parts)[order]
                                     for parts in zip(*(t.area_element_derivatives(jac) for t in of_jac)))
-            blocks = 0.0
+            pieces = []  # (rows (K,) in element order or None for all, blocks (K, 18, 18)) reduced point by point
             if bending or of_jac:
-                blocks = surface_blocks(full[:, order], basis.param_weights[order],
-                                        sum(t.bending_modulus for t in bending), slope, curvature)
-            if of_q:  # closed-form blocks at the terms' supports only, added in place
-                rows, local = self._invariant_blocks(of_q, full, order)
-                if not torch.is_tensor(blocks):
-                    blocks = full.new_zeros(full.shape[1], 18, 18)
-                blocks = blocks.index_add_(0, rows, local)
+                surface = surface_hessian(full[:, order], basis.param_weights[order],
+                                          sum(t.bending_modulus for t in bending), slope, curvature)
+                if modes is None:  # to the unknowns element by element, without the (N, 18, 18) blocks
+                    mats = surface.element_matrices(phi, index, directions, group)
+                    reduced.append(assemble(element_index(index, group), mats, directions.shape[1], n, keep=True))
+                else:
+                    pieces.append((None, surface.result()))
+            if of_q:  # closed-form blocks at the terms' supports only
+                pieces.append(self._invariant_blocks(of_q, full, order))
             if traced or traced_densities:
-                blocks = blocks + self._traced_blocks(traced, traced_densities, derivs, order)
-            reduced.append(point_hessian(blocks, phi, index, directions, group=basis.points_per_triangle))
-            if modes is not None:
-                couplings.append(mode_coupling(blocks, phi, index, directions, modes))
+                pieces.append(self._traced_blocks(traced, traced_densities, derivs, order))
+            if modes is not None and pieces:  # one (N, 18, 18) array, as the rigid modes' coupling reads it
+                blocks = full.new_zeros(full.shape[1], 18, 18)
+                for rows, part in pieces:
+                    blocks = blocks + part if rows is None else blocks.index_add_(0, rows, part)
+                pieces = [(None, blocks)]
+            for rows, blocks in pieces:
+                if not blocks.shape[0]:
+                    continue
+                if rows is not None and rows.numel() == order.numel():  # every point: in element groups
+                    rows = None
+                at = (phi, index) if rows is None else (phi[:, rows], index[rows])
+                reduced.append(point_hessian(blocks, *at, directions, group=group if rows is None else 1))
+                if modes is not None:
+                    couplings.append(mode_coupling(blocks, *at, directions, modes))
         if self._contact and self.contact is not None and self.contact.params.shape[0]:
             cb = self.contact.basis
             with torch.no_grad():
@@ -446,7 +461,7 @@ class QuasistaticProblem(nn.Module):
                 inputs = EnergyInputs(geometry=geo, frozen_geometry=self.frozen_geometry)
                 return sum(t(inputs) for t in traced) + sum(f(geo) for f in densities)
 
-            return block_hessians(energy, derivs[:, order])
+            return None, block_hessians(energy, derivs[:, order])
         inside = torch.zeros_like(params[:, 0], dtype=torch.bool)
         for t in traced + densities:
             inside = inside | t.support(params)
@@ -458,10 +473,9 @@ class QuasistaticProblem(nn.Module):
             inputs = EnergyInputs(geometry=geo, frozen_geometry=self.frozen_geometry)
             return sum(t(inputs) for t in traced) + sum(f(geo) for f in densities)
 
-        blocks = derivs.new_zeros(params.shape[0], 18, 18)
-        if rows.numel():
-            blocks[rows] = block_hessians(energy_inside, derivs[:, order[rows]])
-        return blocks
+        if not rows.numel():
+            return rows, derivs.new_zeros(0, 18, 18)
+        return rows, block_hessians(energy_inside, derivs[:, order[rows]])
 
     def preconditioner(self, shift: float = 1e-6, reduction=None):
         """``apply(v) ~ H^{-1} v``: :meth:`hessian` factorized (``reduction`` (3C, n) maps it to other unknowns)."""

@@ -114,7 +114,7 @@ class StructuredBlocks:
         f = phi.reshape(6, 2, e, p, 12)[:, :, 0].repeat_interleave(m, dim=-1)  # (6, 2, P, 12 m): phi_{d,k} at (k, a)
         v = directions[index[::p]].reshape(2 * e, km, 3)  # v_{k,a} of each element's control points
         # G = Psi^T W point by point, then G C G^T summed over the element's points as one (12 m, P r) (P r, 12 m) product
-        psi = f.permute(1, 2, 3, 0)[:, None, :, :, :, None] * v.reshape(2, e, 1, km, 1, 3)  # (2, E, P, 12 m, 6, 3)
+        psi = v.reshape(2, e, 1, km, 1, 3) * f.permute(1, 2, 3, 0).contiguous()[:, None, :, :, :, None]  # (2, E, P, 12 m, 6, 3)
         g = torch.bmm(psi.reshape(n, km, 18), self.w.reshape(n, 18, r))  # (N, 12 m, r)
         gc = (g @ self.c).reshape(2 * e, p, km, r)
         out = torch.bmm(gc.permute(0, 2, 1, 3).reshape(2 * e, km, p * r),

@@ -344,3 +344,21 @@ def test_non_finite_control_points_are_refused_where_they_come_in(bad):
     holder = torch.nn.ModuleDict({"membrane": mem})
     with pytest.raises(ValueError, match=r"membrane\.control_points contains NaN"):
         holder.load_state_dict({"membrane.control_points": control})
+
+
+def test_the_row_dot_product_is_the_sum_of_the_products_bit_for_bit():
+    """geometry.vectors.dot against (a * b).sum(-1): the values and both gradients, float64 and float32."""
+    from torchmembrane.geometry.vectors import dot
+
+    gen = torch.Generator().manual_seed(8)
+    for dtype in (torch.float64, torch.float32):
+        a = torch.randn(5376, 3, generator=gen, dtype=dtype).requires_grad_(True)
+        b = torch.randn(5376, 3, generator=gen, dtype=dtype).requires_grad_(True)
+        w = torch.randn(5376, generator=gen, dtype=dtype)
+        mine, plain = dot(a, b), (a * b).sum(-1)
+        assert torch.equal(mine, plain)
+        assert all(torch.equal(x, y) for x, y in zip(torch.autograd.grad((w * mine).sum(), (a, b)),
+                                                      torch.autograd.grad((w * plain).sum(), (a, b))))
+    assert dot(torch.ones(2, 4, 3), torch.ones(2, 4, 3)).shape == (2, 4)
+    with pytest.raises(RuntimeError):
+        dot(torch.ones(4, 2), torch.ones(4, 2))  # not 3-vectors

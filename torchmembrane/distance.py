@@ -52,6 +52,7 @@ from . import _checks
 from .geometry.basis import ControlGrid, element_basis
 from .geometry.quadrature import make_rule
 from .geometry.surface import Geometry
+from .geometry.vectors import dot
 
 METHODS = ("grid", "exact")
 
@@ -213,7 +214,7 @@ def _compare(planes, owner: np.ndarray, cells: np.ndarray, obstacles, best, inde
 # ---------------------------------------------------------------------- the distance
 def normal_plane_distance(points: torch.Tensor, normals: torch.Tensor, obstacles: torch.Tensor) -> torch.Tensor:
     """(r - F) . n for (M, 3) surface points, unit normals and obstacle images (nm)."""
-    return ((points - obstacles) * normals).sum(-1)
+    return dot(points - obstacles, normals)
 
 
 def _image(obstacles: torch.Tensor, image: torch.Tensor, x_max: float) -> torch.Tensor:
@@ -259,9 +260,9 @@ def project(membrane, obstacles: torch.Tensor, start: torch.Tensor, steps: int =
         sa, fa = s, obstacles
         e, (r1, r2, r11, r12, r22), f = _objective(membrane, y, sa, fa)
         for _ in range(steps):
-            g1, g2 = (r1 * e).sum(-1), (r2 * e).sum(-1)
-            a11, a12, a22 = (r1 * r1).sum(-1), (r1 * r2).sum(-1), (r2 * r2).sum(-1)
-            h11, h12, h22 = a11 + (r11 * e).sum(-1), a12 + (r12 * e).sum(-1), a22 + (r22 * e).sum(-1)
+            g1, g2 = dot(r1, e), dot(r2, e)
+            a11, a12, a22 = dot(r1, r1), dot(r1, r2), dot(r2, r2)
+            h11, h12, h22 = a11 + dot(r11, e), a12 + dot(r12, e), a22 + dot(r22, e)
             newton = (h11 > 0) & (h11 * h22 - h12**2 > 1e-12 * a11 * a22)
             h11, h12, h22 = torch.where(newton, h11, a11), torch.where(newton, h12, a12), torch.where(newton, h22, a22)
             det = h11 * h22 - h12**2
@@ -345,7 +346,7 @@ def signed_distance(membrane, points: torch.Tensor, method: str = "grid", geomet
     s = project(membrane, images, near.params)
     geo = membrane.evaluate(s)
     e = geo.points - images
-    plane = (e * geo.normals).sum(-1)
+    plane = dot(e, geo.normals)
     L2 = membrane.grid.L2
     on_edge = (s[:, 1] <= 1e-12 * L2) | (s[:, 1] >= L2 * (1 - 1e-12))
     if not on_edge.any():

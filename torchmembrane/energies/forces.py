@@ -30,6 +30,7 @@ import torch
 from torch import nn
 
 from .. import _checks
+from ..geometry.vectors import dot
 from .base import EnergyInputs, integrate, required
 
 
@@ -44,7 +45,7 @@ def frozen_work(points: torch.Tensor, directions: torch.Tensor, weights: torch.T
         raise ValueError(f"points have shape {tuple(points.shape)} but the frozen directions {tuple(directions.shape)}")
     if detach:
         directions, weights = directions.detach(), weights.detach()
-    return integrate((points * directions).sum(-1), weights)
+    return integrate(dot(points, directions), weights)
 
 
 def _same_samples(current, frozen, what: str, term: str) -> None:

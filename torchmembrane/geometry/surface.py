@@ -22,6 +22,8 @@ import dataclasses
 
 import torch
 
+from .vectors import dot
+
 
 @dataclasses.dataclass(frozen=True)
 class Geometry:
@@ -94,9 +96,7 @@ def geometry_from_derivatives(derivs: torch.Tensor, params: torch.Tensor, param_
     cross = torch.linalg.cross(r1, r2, dim=-1)  # (N, 3)
     jac = torch.linalg.vector_norm(cross, dim=-1)  # (N,) sqrt(a)
     n = cross / jac[:, None]
-    a11 = (r1 * r1).sum(-1)
-    a12 = (r1 * r2).sum(-1)
-    a22 = (r2 * r2).sum(-1)
+    a11, a12, a22 = dot(r1, r1), dot(r1, r2), dot(r2, r2)
     metric = torch.stack([torch.stack([a11, a12], -1), torch.stack([a12, a22], -1)], -2)
     first = dict(params=params, points=r, r1=r1, r2=r2, normals=n, metric=metric, area_element=jac,
                  weights=param_weights * jac)
@@ -104,9 +104,7 @@ def geometry_from_derivatives(derivs: torch.Tensor, params: torch.Tensor, param_
         return Geometry(**first, r11=None, r12=None, r22=None, second_form=None, mean_curvature=None,
                         gaussian_curvature=None, k1=None, k2=None)
     r11, r12, r22 = second
-    b11 = (r11 * n).sum(-1)
-    b12 = (r12 * n).sum(-1)
-    b22 = (r22 * n).sum(-1)
+    b11, b12, b22 = dot(r11, n), dot(r12, n), dot(r22, n)
     det_a = jac**2
     mean = -(a22 * b11 - 2 * a12 * b12 + a11 * b22) / (2 * det_a)
     gauss = (b11 * b22 - b12**2) / det_a

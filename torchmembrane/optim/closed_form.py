@@ -24,6 +24,8 @@ from __future__ import annotations
 
 import torch
 
+from ..geometry.vectors import dot
+
 A, B, P, Q, S = 1, 2, 3, 4, 5  # slots of r_1, r_2, r_11, r_12, r_22 in D
 
 
@@ -148,7 +150,7 @@ def _metric(blocks: StructuredBlocks, derivs: torch.Tensor, cols: tuple[int, int
     H_E = 2 I at (r_1, r_1), H_G = 2 I at (r_2, r_2), H_F = I at (r_1, r_2) and (r_2, r_1).
     """
     a, b = derivs[A], derivs[B]
-    e, f, g = (a * a).sum(-1), (a * b).sum(-1), (b * b).sum(-1)
+    e, f, g = dot(a, a), dot(a, b), dot(b, b)
     c_phi, c_e, c_f, c_g = cols
     w = blocks.w
     w[:, A, :, c_e], w[:, A, :, c_f], w[:, B, :, c_f], w[:, B, :, c_g] = 2 * a, b, a, 2 * b
@@ -198,7 +200,7 @@ def surface_hessian(derivs: torch.Tensor, weights: torch.Tensor, mu_bend: float 
     a, b = derivs[A], derivs[B]
     bending = mu_bend != 0.0
     blocks = StructuredBlocks(derivs, 8 if bending else 4)  # columns: gphi, gE, gF, gG [, gN, gT_11, gT_12, gT_22]
-    e, f, g = (a * a).sum(-1), (a * b).sum(-1), (b * b).sum(-1)
+    e, f, g = dot(a, a), dot(a, b), dot(b, b)
     phi = e * g - f**2
     hphi = torch.zeros_like(phi)  # the coefficient of Hphi
     gphi2 = torch.zeros_like(phi)  # the coefficient of gphi gphi^T
@@ -208,7 +210,7 @@ def surface_hessian(derivs: torch.Tensor, weights: torch.Tensor, mu_bend: float 
         gphi2 = gphi2 + weights * (curvature / (4 * jac**2) - slope / (4 * jac**3))
     if bending:
         cross = torch.linalg.cross(a, b, dim=-1)
-        t = [(cross * derivs[slot]).sum(-1) for slot in (P, Q, S)]
+        t = [dot(cross, derivs[slot]) for slot in (P, Q, S)]
         big_n = g * t[0] - 2 * f * t[1] + e * t[2]
         kappa = 0.5 * mu_bend * weights
         p52 = phi ** -2.5
@@ -278,7 +280,7 @@ def metric_blocks(derivs: torch.Tensor, weights: torch.Tensor, first: torch.Tens
 def metric_derivatives(h, derivs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """First (N, 3) and second (N, 3, 3) derivatives of a density h(E, F, G) (N,) at D, by autograd on (E, F, G)."""
     a, b = derivs[A], derivs[B]
-    e = torch.stack([(a * a).sum(-1), (a * b).sum(-1), (b * b).sum(-1)], dim=-1).detach().requires_grad_(True)
+    e = torch.stack([dot(a, a), dot(a, b), dot(b, b)], dim=-1).detach().requires_grad_(True)
     with torch.enable_grad():
         (first,) = torch.autograd.grad(h(e[:, 0], e[:, 1], e[:, 2]).sum(), e, create_graph=True)
         second = torch.stack([torch.autograd.grad(first[:, k].sum(), e, retain_graph=k < 2)[0] for k in range(3)], 1)
@@ -305,8 +307,7 @@ def invariants(derivs: torch.Tensor) -> torch.Tensor:
     """
     a, b = derivs[A], derivs[B]
     cross = torch.linalg.cross(a, b, dim=-1)
-    return torch.stack([(a * a).sum(-1), (a * b).sum(-1), (b * b).sum(-1)]
-                       + [(cross * derivs[slot]).sum(-1) for slot in (P, Q, S)], dim=-1)
+    return torch.stack([dot(a, a), dot(a, b), dot(b, b)] + [dot(cross, derivs[slot]) for slot in (P, Q, S)], dim=-1)
 
 
 def invariant_derivatives(h, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -27,6 +27,7 @@ import scipy.sparse
 import torch
 from torch import nn
 
+from ..geometry.vectors import dot
 from ..membrane import Membrane
 
 
@@ -112,7 +113,7 @@ class NormalCoordinates(nn.Module):
         self.apply()
         out = inner()
         grad = self.membrane.control_points.grad
-        self.w.grad = (grad * self.normals).sum(-1) if grad is not None else torch.zeros_like(self.w)
+        self.w.grad = dot(grad, self.normals) if grad is not None else torch.zeros_like(self.w)
         return out
 
     def directions(self) -> torch.Tensor:
@@ -241,7 +242,7 @@ class TranslatingNormalCoordinates(NormalCoordinates):
             self.u.grad = torch.zeros_like(self.u)
         else:
             modes = (self._fields * grad).sum((1, 2, 3))
-            self.u.grad = torch.cat([(grad * self.normals).sum(-1).reshape(-1), modes])
+            self.u.grad = torch.cat([dot(grad, self.normals).reshape(-1), modes])
         return out
 
     def translation_column(self, problem) -> tuple[torch.Tensor, torch.Tensor]:
@@ -257,7 +258,7 @@ class TranslatingNormalCoordinates(NormalCoordinates):
         columns, block = [], []
         for k, field in enumerate(self._fields):
             (hv,) = torch.autograd.grad((grad * field).sum(), x, retain_graph=k + 1 < self.modes)  # H_X M_k
-            columns.append((hv * self.normals).sum(-1).reshape(-1))
+            columns.append(dot(hv, self.normals).reshape(-1))
             block.append((self._fields * hv).sum((1, 2, 3)))
         border = torch.stack(columns, 1).detach()
         k_block = torch.stack(block, 1).detach()

@@ -48,6 +48,7 @@ from ..energies.boundary import edge_hold_penalty
 from ..energies.regularization import MeshRegularity, area_shear_density, symmetric_dirichlet_density
 from ..geometry import two_by_two
 from ..geometry.surface import Geometry
+from ..geometry.vectors import dot
 from ..membrane import Membrane
 from ..optim import PreconditionedLBFGS
 from ..optim.closed_form import metric_blocks, metric_derivatives
@@ -64,9 +65,9 @@ def surface_offset(points: torch.Tensor, old: Geometry) -> torch.Tensor:
     e = d . n - 1/2 delta^T b delta with d = points - r_old(s) and delta = a^-1 (r_1 . d, r_2 . d).
     """
     d = points - old.points
-    delta = two_by_two.solve(old.metric, (d * old.r1).sum(-1), (d * old.r2).sum(-1))  # (N, 2)
+    delta = two_by_two.solve(old.metric, dot(d, old.r1), dot(d, old.r2))  # (N, 2)
     curved = (delta[:, :, None] * old.second_form * delta[:, None, :]).sum((-2, -1))
-    return (d * old.normals).sum(-1) - 0.5 * curved
+    return dot(d, old.normals) - 0.5 * curved
 
 
 @dataclasses.dataclass(frozen=True)
@@ -163,7 +164,7 @@ class Reparametrizer(nn.Module):
         inv = torch.linalg.inv(old.metric)
         m = tangents @ inv @ old.second_form @ inv @ tangents.transpose(1, 2)  # (N, 3, 3)
         d = full[0] - old.points
-        e = (d * old.normals).sum(-1) - 0.5 * (d[:, None, :] @ m @ d[:, :, None])[:, 0, 0]
+        e = dot(d, old.normals) - 0.5 * (d[:, None, :] @ m @ d[:, :, None])[:, 0, 0]
         grad_e = old.normals - (m @ d[:, :, None])[..., 0]
         shape = w_shape * old.weights[:, None, None] * (grad_e[:, :, None] * grad_e[:, None, :] - e[:, None, None] * m)
         order, phi, index = element_points(basis)

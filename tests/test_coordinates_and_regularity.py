@@ -399,7 +399,8 @@ def test_scene_obstacle_f_max_reaches_the_tether():
 
 
 def test_the_two_by_two_closed_forms_equal_torch_linalg():
-    """determinant, adjugate_trace and solve against torch.linalg on random (non-symmetric) 2 x 2 batches."""
+    """determinant, adjugate_trace, solve and quadratic_form against torch.linalg and einsum on random
+    (non-symmetric) 2 x 2 batches."""
     from torchmembrane.geometry import two_by_two
 
     gen = torch.Generator().manual_seed(11)
@@ -412,3 +413,5 @@ def test_the_two_by_two_closed_forms_equal_torch_linalg():
                                rtol=1e-12, atol=1e-12)
     torch.testing.assert_close(two_by_two.solve(a, rhs[:, 0], rhs[:, 1]), torch.linalg.solve(a, rhs),
                                rtol=1e-12, atol=1e-12)
+    quadratic = torch.einsum("ni,nij,nj->n", rhs, a, rhs)  # a is not symmetric: both off-diagonal entries count
+    torch.testing.assert_close(two_by_two.quadratic_form(a, rhs), quadratic, rtol=1e-13, atol=1e-13)

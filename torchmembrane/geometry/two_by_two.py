@@ -27,3 +27,10 @@ def solve(a: torch.Tensor, b1: torch.Tensor, b2: torch.Tensor) -> torch.Tensor:
     """x (..., 2) with a x = (b1, b2): adj(a) b / det a."""
     return torch.stack([a[..., 1, 1] * b1 - a[..., 0, 1] * b2, a[..., 0, 0] * b2 - a[..., 1, 0] * b1], -1) \
         / determinant(a)[..., None]
+
+
+def quadratic_form(a: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """x^T a x (...) for x (..., 2): a11 x1^2 + (a12 + a21) x1 x2 + a22 x2^2 (a sum over the 2 x 2 entries
+    would reduce over two dimensions of 2, which costs PyTorch's CPU kernels more than the arithmetic)."""
+    x1, x2 = x[..., 0], x[..., 1]
+    return a[..., 0, 0] * x1 * x1 + (a[..., 0, 1] + a[..., 1, 0]) * x1 * x2 + a[..., 1, 1] * x2 * x2

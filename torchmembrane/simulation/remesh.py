@@ -66,7 +66,7 @@ def surface_offset(points: torch.Tensor, old: Geometry) -> torch.Tensor:
     """
     d = points - old.points
     delta = two_by_two.solve(old.metric, dot(d, old.r1), dot(d, old.r2))  # (N, 2)
-    curved = (delta[:, :, None] * old.second_form * delta[:, None, :]).sum((-2, -1))
+    curved = two_by_two.quadratic_form(old.second_form, delta)  # delta^T b delta
     return dot(d, old.normals) - 0.5 * curved
 
 

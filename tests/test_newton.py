@@ -341,6 +341,9 @@ def test_closed_form_metric_blocks_equal_the_autograd_ones():
     closed = metric_blocks(full, term.ref_weights, first, second)  # mu_mesh / 2 = 1
     assert float(auto.abs().max()) > 1e-3
     assert torch.allclose(closed, auto, rtol=0, atol=1e-12 * float(auto.abs().max()))
+    leading = metric_blocks(full, term.ref_weights, first, second, quantities=3)  # (r, r_1, r_2) alone
+    assert leading.shape == (closed.shape[0], 9, 9) and float(closed[:, 9:].abs().max()) == 0.0
+    assert torch.allclose(leading, closed[:, :9, :9], rtol=0, atol=1e-15 * float(auto.abs().max()))
 
 
 @pytest.mark.parametrize("target", ["metric", "area"])

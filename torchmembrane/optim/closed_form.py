@@ -76,21 +76,27 @@ class StructuredBlocks:
         if i != j:
             self._add(self.scalars, (j, i), x)
 
-    def result(self) -> torch.Tensor:
-        """The (N, 18, 18) blocks, rows and columns ordered (slot, xyz)."""
-        n = self.c.shape[0]
-        w = self.w.reshape(n, 18, -1)
-        out = torch.bmm(w @ self.c, w.transpose(1, 2))  # (N, 18, 18)
+    def result(self, quantities: int = 6) -> torch.Tensor:
+        """The (N, 3 k, 3 k) blocks of the first k = ``quantities`` slots, rows and columns ordered (slot, xyz).
+
+        k = 6 gives all (N, 18, 18); a density of (r, r_1, r_2) alone needs k = 3 (its rows beyond are zero).
+        """
+        n, size = self.c.shape[0], 3 * quantities
+        w = self.w[:, :quantities].reshape(n, size, -1)
+        out = torch.bmm(w @ self.c, w.transpose(1, 2))  # (N, 3 k, 3 k)
         eps3 = _levi_civita(out)
-        blocks = {key: torch.einsum("lmn,Nl->Nmn", eps3, y) for key, y in self.skews.items()}  # S(y)_mn = eps_lmn y_l
+        inside = lambda key: max(key) < quantities  # noqa: E731
+        blocks = {key: torch.einsum("lmn,Nl->Nmn", eps3, y)  # S(y)_mn = eps_lmn y_l
+                  for key, y in self.skews.items() if inside(key)}
         eye = torch.eye(3, dtype=out.dtype, device=out.device)
         for key, x in self.scalars.items():
-            self._add(blocks, key, x[:, None, None] * eye)
-        if blocks:  # every block in one scattered add: flat index 18 (3 i + a) + 3 j + b of entry (a, b) at (i, j)
+            if inside(key):
+                self._add(blocks, key, x[:, None, None] * eye)
+        if blocks:  # every block in one scattered add: flat index 3k (3 i + a) + 3 j + b of entry (a, b) at (i, j)
             keys = torch.tensor(list(blocks), device=out.device)  # (K, 2)
             a = torch.arange(3, device=out.device)
-            flat = (18 * (3 * keys[:, 0, None, None] + a[:, None]) + 3 * keys[:, 1, None, None] + a).reshape(-1)
-            out.view(n, 324).index_add_(1, flat, torch.stack(list(blocks.values()), 1).reshape(n, -1))
+            flat = (size * (3 * keys[:, 0, None, None] + a[:, None]) + 3 * keys[:, 1, None, None] + a).reshape(-1)
+            out.view(n, size * size).index_add_(1, flat, torch.stack(list(blocks.values()), 1).reshape(n, -1))
         return out
 
     def element_matrices(self, phi: torch.Tensor, index: torch.Tensor, directions: torch.Tensor,
@@ -257,8 +263,10 @@ def area_element_blocks(derivs: torch.Tensor, weights: torch.Tensor, slope: torc
 
 
 def metric_blocks(derivs: torch.Tensor, weights: torch.Tensor, first: torch.Tensor,
-                  second: torch.Tensor) -> torch.Tensor:
+                  second: torch.Tensor, quantities: int = 6) -> torch.Tensor:
     """(N, 18, 18) Hessians in D of h(E, F, G) w, a density of the first fundamental form.
+
+    ``quantities = 3`` gives the (N, 9, 9) blocks of (r, r_1, r_2) alone, all that is not zero.
 
     With e = (E, F, G), h_i = dh/de_i (``first``, (N, 3)) and h_ij (``second``, (N, 3, 3)):
 
@@ -274,7 +282,7 @@ def metric_blocks(derivs: torch.Tensor, weights: torch.Tensor, first: torch.Tens
     blocks.identity(A, A, 2 * weights * first[:, 0])
     blocks.identity(A, B, weights * first[:, 1])
     blocks.identity(B, B, 2 * weights * first[:, 2])
-    return blocks.result()
+    return blocks.result(quantities)
 
 
 def metric_derivatives(h, derivs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -168,11 +168,12 @@ class Reparametrizer(nn.Module):
         grad_e = old.normals - (m @ d[:, :, None])[..., 0]
         shape = w_shape * old.weights[:, None, None] * (grad_e[:, :, None] * grad_e[:, None, :] - e[:, None, None] * m)
         order, phi, index = element_points(basis)
-        blocks = metric_blocks(full[:, order], self.mesh.ref_weights[order], first[order], second[order])
+        blocks = metric_blocks(full[:, order], self.mesh.ref_weights[order], first[order], second[order],
+                               quantities=3)  # (N, 9, 9): R reads r, r_1 and r_2 alone
         blocks[:, :3, :3] += shape[order]
         x = membrane.control_points
         p = basis.points_per_triangle
-        mats = identity_element_matrices(blocks, phi, p, quantities=3)  # R reads r, r_1 and r_2 alone
+        mats = identity_element_matrices(blocks, phi, p, quantities=3)
         mat = assemble(element_index(index, p), mats, 3, 3 * x.shape[0] * x.shape[1], keep=True) + gram
         return HessianApproximation(mat.tocsc(), None, definite=False).factorize(x)
 

@@ -121,8 +121,9 @@ class StructuredBlocks:
         e, km = n // (2 * p), 12 * m
         f = phi.reshape(6, 2, e, p, 12)[:, :, 0].repeat_interleave(m, dim=-1)  # (6, 2, P, 12 m): phi_{d,k} at (k, a)
         v = directions[index[::p]].reshape(2 * e, km, 3)  # v_{k,a} of each element's control points
-        # G = Psi^T W point by point, then G C G^T summed over the element's points as one (12 m, P r) (P r, 12 m) product
-        psi = v.reshape(2, e, 1, km, 1, 3) * f.permute(1, 2, 3, 0).contiguous()[:, None, :, :, :, None]  # (2, E, P, 12 m, 6, 3)
+        # G = Psi^T W point by point, then G C G^T summed over the element's points: (12 m, P r) times (P r, 12 m)
+        basis = f.permute(1, 2, 3, 0).contiguous()[:, None, :, :, :, None]  # (2, 1, P, 12 m, 6, 1), contiguous first
+        psi = v.reshape(2, e, 1, km, 1, 3) * basis  # (2, E, P, 12 m, 6, 3)
         g = torch.bmm(psi.reshape(n, km, 18), self.w.reshape(n, 18, r))  # (N, 12 m, r)
         gc = (g @ self.c).reshape(2 * e, p, km, r)
         out = torch.bmm(gc.permute(0, 2, 1, 3).reshape(2 * e, km, p * r),
@@ -131,7 +132,7 @@ class StructuredBlocks:
             keys = [key for key in table if key[0] <= key[1]]  # the mirror (j, i) holds x, or -y
             if not keys:
                 continue
-            tensor = v @ v.transpose(1, 2) if mirror > 0 else _outer_cross(v)  # v . v (2E, 12 m, 12 m), v x v (.., 3)
+            tensor = v @ v.transpose(1, 2) if mirror > 0 else _outer_cross(v)  # v . v (2E, K, K), v x v (.., 3)
             pairs = torch.stack([f[i, :, :, :, None] * f[j, :, :, None, :]
                                  + (mirror * f[j, :, :, :, None] * f[i, :, :, None, :] if i != j else 0.0)
                                  for i, j in keys], 2)  # phi_i phi_j^T + its mirror, (2, P, K, 12 m, 12 m)

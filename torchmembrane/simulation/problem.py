@@ -369,8 +369,6 @@ class QuasistaticProblem(nn.Module):
             for rows, blocks in pieces:
                 if not blocks.shape[0]:
                     continue
-                if rows is not None and rows.numel() == order.numel():  # every point: in element groups
-                    rows = None
                 at = (phi, index) if rows is None else (phi[:, rows], index[rows])
                 reduced.append(point_hessian(blocks, *at, directions, group=group if rows is None else 1))
                 if modes is not None:
@@ -411,8 +409,9 @@ class QuasistaticProblem(nn.Module):
         return (torch.as_tensor(border, **like).reshape(n, -1), torch.as_tensor(fields.T @ products, **like))
 
     def _invariant_blocks(self, terms: list, full: torch.Tensor, order: torch.Tensor
-                          ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Closed-form blocks of the terms with an ``invariant_density``: rows (K,) in element order, blocks (K, 18, 18).
+                          ) -> tuple[torch.Tensor | None, torch.Tensor]:
+        """Closed-form blocks of the terms with an ``invariant_density``: rows (K,) in element order (None: every
+        point), blocks (K, 18, 18).
 
         Each such term is sum_i w_i h(q_i) over its support (all points without ``support``), h a
         function of the invariants q = (E, F, G, T_11, T_12, T_22) (optim.closed_form.invariants):
@@ -423,8 +422,9 @@ class QuasistaticProblem(nn.Module):
         """
         basis = self.membrane.basis
         params, weights = basis.params[order], basis.param_weights[order]
+        everywhere = not all(hasattr(t, "support") for t in terms)
         inside = torch.ones_like(params[:, 0], dtype=torch.bool)
-        if all(hasattr(t, "support") for t in terms):
+        if not everywhere:
             inside = torch.zeros_like(inside)
             for t in terms:
                 inside = inside | t.support(params)
@@ -439,16 +439,17 @@ class QuasistaticProblem(nn.Module):
 
         d = full[:, order[rows]]
         first, second = invariant_derivatives(density, invariants(d))
-        return rows, invariant_blocks(d, weights[rows], first, second)
+        return None if everywhere else rows, invariant_blocks(d, weights[rows], first, second)
 
     def _traced_blocks(self, traced: list, densities: list, derivs: torch.Tensor,
-                       order: torch.Tensor) -> torch.Tensor:
-        """Block Hessians (N, 18, 18) in element order of the local terms without a closed form, by autograd.
+                       order: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor]:
+        """Block Hessians of the local terms without a closed form, by autograd: rows, blocks (K, 18, 18).
 
         Where every such term names its ``support(params)`` (the points where its density can be
         non-zero, as the leading-edge band does), the blocks are differentiated at the union of the
-        supports only and are zero elsewhere; otherwise at every point.  ``derivs`` (6, N, 3) is D in
-        point order, ``order`` (N,) the element order (optim.hessian.element_points).
+        supports only, whose rows (K,) in element order are returned, and are zero elsewhere; otherwise
+        at every point, in element order, with rows None.  ``derivs`` (6, N, 3) is D in point order,
+        ``order`` (N,) the element order (optim.hessian.element_points).
         """
         mem, basis = self.membrane, self.membrane.basis
         params, weights = basis.params[order], basis.param_weights[order]

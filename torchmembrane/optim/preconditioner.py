@@ -25,6 +25,7 @@ import scipy.sparse
 import scipy.sparse.linalg
 import torch
 
+from .banded import BAND_FLOPS, band_order, definite_cholesky
 from .hessian import block_hessians  # the per-point blocks, one batched pass (also the Newton solver's)
 
 
@@ -52,6 +53,19 @@ def definite_lu(mat: scipy.sparse.spmatrix, shift: float = 1e-6, max_tries: int 
             return lu, tau
         relative = max(10 * relative, 1e-4)
     raise np.linalg.LinAlgError(f"no shift up to {tau:.3g} makes the Hessian approximation positive definite")
+
+
+def definite_factor(mat: scipy.sparse.spmatrix, shift: float = 1e-6):
+    """(factor, tau): ``mat + tau I`` factorized with the smallest tried shift that makes it definite.
+
+    The banded Cholesky (optim.banded.definite_cholesky) while its n b^2 flops stay below
+    ``BAND_FLOPS``, else SuperLU (:func:`definite_lu`); both shift alike, and ``factor.solve`` is
+    (mat + tau I)^-1 either way.
+    """
+    order = band_order(mat)
+    if mat.shape[0] * float(order[1]) ** 2 <= BAND_FLOPS:
+        return definite_cholesky(mat, shift, order=order)
+    return definite_lu(mat, shift)
 
 
 def project_psd(blocks: torch.Tensor) -> torch.Tensor:
@@ -162,7 +176,7 @@ class HessianApproximation:
             mat = mat + scipy.sparse.identity(mat.shape[0], format="csc") * (shift * max(scale, 1e-300))
             lu = scipy.sparse.linalg.splu(mat.tocsc())
         else:
-            lu, tau = definite_lu(mat, shift)
+            lu, tau = definite_factor(mat, shift)
             mat = mat + scipy.sparse.identity(mat.shape[0], format="csc") * tau
         if u is not None:
             pu = lu.solve(u)  # P^{-1} U

@@ -14,7 +14,7 @@ from torchmembrane.geometry.surface import geometry_from_derivatives
 from torchmembrane.membrane import Membrane
 from torchmembrane.optim.preconditioner import local_hessian
 from torchmembrane.simulation.coordinates import NormalCoordinates, control_point_normals
-from torchmembrane.simulation.remesh import Reparametrizer, surface_offset
+from torchmembrane.simulation.remesh import Reparametrizer, line_move, surface_offset
 from torchmembrane.surfaces import CylinderPatch
 from torchmembrane.testing import gradcheck_energy, perturbed_membrane
 
@@ -254,6 +254,21 @@ def test_reparametrizer_regularizes_and_keeps_the_shape():
     assert after < 0.5 * before
     assert float((radial - cyl.radius).abs().max()) < 0.2  # nm: still on the cylinder (fit error about 0.05)
     assert float((line_after - line_before).abs().max()) < 0.05  # nm: the boundary line is held
+
+
+def test_the_line_move_is_the_change_of_the_boundary_samples():
+    """line_move (the re-parametrization's boundary term) against the boundary geometry evaluated twice."""
+    m = perturbed_membrane(7, 9, amplitude=4.0, seed=3)
+    with torch.no_grad():
+        before = m.boundary().geometry
+        y_old = m.periodic_part().clone()
+        m.control_points.add_(torch.randn(m.control_points.shape, dtype=m.control_points.dtype,
+                                          generator=torch.Generator().manual_seed(4)))
+        after = m.boundary().geometry.points
+        moved = line_move(m.point_basis(before.params), m.periodic_part(), y_old)
+    expected = after - before.points
+    assert float(expected.abs().max()) > 0.1
+    assert torch.allclose(moved, expected, rtol=0, atol=1e-12 * float(before.points.abs().max()))
 
 
 def test_area_target_spreads_the_area_and_keeps_the_shape():

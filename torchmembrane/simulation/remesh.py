@@ -47,6 +47,7 @@ from ..energies.base import integrate
 from ..energies.boundary import edge_hold_penalty
 from ..energies.regularization import MeshRegularity, area_shear_density, symmetric_dirichlet_density
 from ..geometry import two_by_two
+from ..geometry.basis import PointBasis
 from ..geometry.surface import Geometry
 from ..geometry.vectors import dot
 from ..membrane import Membrane
@@ -68,6 +69,13 @@ def surface_offset(points: torch.Tensor, old: Geometry) -> torch.Tensor:
     delta = two_by_two.solve(old.metric, dot(d, old.r1), dot(d, old.r2))  # (N, 2)
     curved = two_by_two.quadratic_form(old.second_form, delta)  # delta^T b delta
     return dot(d, old.normals) - 0.5 * curved
+
+
+def line_move(points: PointBasis, y: torch.Tensor, y_old: torch.Tensor) -> torch.Tensor:
+    """r(s_k) - r_old(s_k) (M, 3) at the M samples of ``points`` when the periodic coefficients go from
+    y_old to y (C, 3): sum_j phi_j(s_k) (y - y_old)_j, linear in y (the affine part cancels)."""
+    change = (y - y_old)[points.index]  # (M, 12, 3)
+    return torch.einsum("mk,mkc->mc", points.phi[0], change)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -185,6 +193,8 @@ class Reparametrizer(nn.Module):
         with torch.no_grad():
             old = membrane()
             old_line = membrane.boundary(self.points_per_cell).geometry
+            line_basis = membrane.point_basis(old_line.params)  # the samples stay at their s
+            old_y = membrane.periodic_part()
             log_mean = self.log_area_ratio(old)
             start = float(self.regularity(old, log_mean))
 
@@ -193,8 +203,8 @@ class Reparametrizer(nn.Module):
 
         def objective() -> torch.Tensor:
             geo = membrane(second_order=False)
-            line = membrane.boundary(self.points_per_cell).geometry
-            boundary = edge_hold_penalty(line.points, old_line.points, old_line.weights, 0.5 * w_line)
+            moved = line_move(line_basis, membrane.periodic_part(), old_y)  # (B, 3)
+            boundary = edge_hold_penalty(moved, torch.zeros_like(moved), old_line.weights, 0.5 * w_line)
             return self.regularity(geo, log_mean) + shape_term(geo) + boundary
 
         def closure():

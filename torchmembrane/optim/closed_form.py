@@ -132,22 +132,26 @@ class StructuredBlocks:
             keys = [key for key in table if key[0] <= key[1]]  # the mirror (j, i) holds x, or -y
             if not keys:
                 continue
-            tensor = v @ v.transpose(1, 2) if mirror > 0 else _outer_cross(v)  # v . v (2E, K, K), v x v (.., 3)
+            tensor = v @ v.transpose(1, 2) if mirror > 0 else _outer_cross(v)  # v . v (2E, K, K), v x v (2E, 3, K, K)
             pairs = torch.stack([f[i, :, :, :, None] * f[j, :, :, None, :]
                                  + (mirror * f[j, :, :, :, None] * f[i, :, :, None, :] if i != j else 0.0)
                                  for i, j in keys], 2)  # phi_i phi_j^T + its mirror, (2, P, K, 12 m, 12 m)
             values = torch.stack([table[key] for key in keys], 1).reshape(2, e, p, len(keys), -1)  # x (.., 1), y (.., 3)
             coef = values.permute(0, 1, 4, 2, 3).reshape(2, -1, p * len(keys))  # (2, E c, P K)
             summed = (coef @ pairs.reshape(2, p * len(keys), km * km)).reshape(2 * e, -1, km, km)  # (2E, c, ..)
-            out = out + (summed[:, 0] * tensor if mirror > 0 else (summed.permute(0, 2, 3, 1) * tensor).sum(-1))
+            out = out + (summed[:, 0] * tensor if mirror > 0 else (summed * tensor).sum(1))  # sum_c y_c (v x v)_c
         return out
 
 
 def _outer_cross(v: torch.Tensor) -> torch.Tensor:
-    """(B, K, K, 3) the cross products v_k x v_l of the rows of v (B, K, 3)."""
+    """(B, 3, K, K) the cross products v_k x v_l of the rows of v (B, K, 3), component first.
+
+    Component first, the sum over c of y_c (v_k x v_l)_c adds three contiguous (K, K) tables; over a
+    last dimension of 3 the same sum cost 5 times more (geometry.vectors).
+    """
     i1, i2 = (1, 2, 0), (2, 0, 1)  # (x x z)_c = x_(c+1) z_(c+2) - x_(c+2) z_(c+1)
     return torch.stack([v[:, :, None, i1[c]] * v[:, None, :, i2[c]] - v[:, :, None, i2[c]] * v[:, None, :, i1[c]]
-                        for c in range(3)], -1)
+                        for c in range(3)], 1)
 
 
 def _metric(blocks: StructuredBlocks, derivs: torch.Tensor, cols: tuple[int, int, int, int], scale: torch.Tensor):

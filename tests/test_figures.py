@@ -49,3 +49,20 @@ def test_snapshot_figure_shares_one_colour_scale_and_draws_sections(tmp_path):
     image = imread(path)[..., :3]  # (H, W, 3) in [0, 1]
     assert image.shape[1] > image.shape[0] > 200
     assert (image.min(-1) < 0.9).mean() > 0.03 and image.std() > 0.05  # drawn on, not blank
+
+
+def test_the_solver_figure_names_the_iterations_of_the_run_s_method(tmp_path):
+    import json
+
+    from torchmembrane.io.render import _solver_method, solver_figure
+
+    records = [dict(time=0.1 * k, iterations=3 + k, line_search_steps=4 + k, min_area_ratio=0.9, max_area_ratio=1.1)
+               for k in range(3)]
+    for method, label in (("newton", "Newton steps"), ("lbfgs", "L-BFGS iterations"), (None, "solver iterations")):
+        fig = solver_figure(records, method)
+        texts = [t.get_text() for t in fig.axes[0].get_legend().get_texts()]
+        assert texts == [label, "line-search evaluations"]
+        assert list(fig.axes[0].lines[0].get_ydata()) == [3, 4, 5]
+    (tmp_path / "scene.json").write_text(json.dumps({"solver": {"method": "newton"}}))
+    assert _solver_method(tmp_path) == "newton"
+    assert _solver_method(tmp_path / "missing") is None

@@ -241,7 +241,14 @@ def test_the_tube_gradient_in_control_points_matches_finite_differences_of_ordin
     run, eq, values, grads, c, x0, x_star = tube_xyz
     assert eq.stats.smallest_eigenvalue > 1e-8 * eq.stats.largest_eigenvalue  # the tangential modes are held
     assert float(run.problem.obstacle_forces()["push"][0]) > 1.0
-    errors = check_against_differences(eq, eq, values, grads, c, x_star)
+    # the differences' solves to 1e-11 from the equilibrium at 1e-11, as in the held chart: at 5e-9 a solve may
+    # stop anywhere within its tolerance along the soft modes, and so may the forward's X* (the banded
+    # factorization's round-off moved push.mu_push's difference by 1e-5 of it; from the tight start the
+    # differences agree with the implicit gradient to 1e-6)
+    tighter = Equilibrium(run.problem, tight(run, grad_tol=1e-11), eq.names)
+    with torch.no_grad():
+        start = tighter(values, x_star)
+    errors = check_against_differences(eq, tighter, values, grads, c, start)
     assert_tube_errors(errors)
 
 

@@ -46,8 +46,13 @@ def test_the_scene_builds_it_only_with_a_translation_and_the_flag_turns_it_off()
     assert "translation_predictor" not in names(data)
 
 
-def _one_step_from(state, data: dict, predict: bool):
-    """The surface points (N, 3) after one step from ``state``, with or without the predictor; the record."""
+class _AtTheSolve(Exception):
+    """Raised in place of the solve, once its start and the problem there are read."""
+
+
+def _problem_at_the_solve(state, data: dict, predict: bool, probe: torch.Tensor | None):
+    """From ``state``, one step up to its solve, with or without the predictor: the control points the solve
+    would start from, and the frozen problem's energy and gradient at ``probe`` (control points) if given."""
     data = copy.deepcopy(data)
     data["solver"]["predict_translation"] = predict
     run = tm.build(tm.Scene.from_dict(data))
@@ -56,31 +61,49 @@ def _one_step_from(state, data: dict, predict: bool):
     if not predict:
         state.processes.pop("translation_predictor")
     sim.restore(state)
-    record = sim.step()
-    with torch.no_grad():
-        return run.membrane().points, record
+    seen = {}
+
+    def solve():
+        seen["start"] = run.membrane.control_points.detach().clone()
+        if probe is not None:
+            with torch.no_grad():
+                run.membrane.control_points.copy_(probe)
+            run.problem.freeze()
+            total, _ = run.problem.closure()
+            seen["energy"], seen["gradient"] = total, run.membrane.control_points.grad.clone()
+        raise _AtTheSolve
+
+    sim.solve = solve
+    with pytest.raises(_AtTheSolve):
+        sim.step()
+    return seen
 
 
-@pytest.mark.slow
-def test_with_the_predictor_a_step_reaches_the_same_shape_within_the_solve_tolerance():
-    """The predictor changes where a solve starts, not where it ends.  From one state, one step with and one
-    without it: the shapes differ by what the solver's tolerances allow, so a 100-fold tighter tolerance
-    brings them closer (a predictor that changed the equilibrium would keep them apart).  How many outer
-    iterations it saves is measured in benchmarks/bench_lamellipodium.py, not asserted here."""
-    gaps = []
-    # the rotation about the front is a soft mode on this 7 x 13 grid with 16 ends: the fixed point needs
-    # 23-27 outer iterations at the scene's tolerance (11 without the rotation) and 35-49 at the tight one,
-    # and the two loose shapes end 5.2 nm apart (0.09 nm without it); 0.5 nm at the tight tolerance
-    for tolerances in ({"max_outer": 40}, {"grad_tol": 4e-5, "fixed_point_tol": 1e-3, "max_outer": 80}):
-        data = small(count=16, t_end=0.6)
-        data["solver"].update(tolerances)
-        sim = tm.Simulation(tm.build(tm.Scene.from_dict(data)))
-        for _ in range(3):  # the relaxation and two steps: the predictor has a velocity
-            sim.step()
-        state = sim.state()
-        assert torch.isfinite(state.processes["translation_predictor"]["last"]).all()
-        (a, ra), (b, rb) = (_one_step_from(state, data, predict) for predict in (True, False))
-        assert ra.converged and rb.converged
-        gaps.append(float((a - b).norm(dim=-1).max()))
-    loose, tight = gaps
-    assert tight < 0.5 * loose, gaps
+def test_the_predictor_moves_the_start_of_the_solve_and_leaves_its_problem():
+    """The predictor changes where a solve starts, not what it solves.  From one state, the step with and the
+    step without it: the solve's starts differ by one rigid translation along the solver's direction, and the
+    frozen problems are the same function (their energy and gradient agree at a common point), so they have
+    the same equilibria.
+
+    The ends of the two full solves are not compared: on this 7 x 13 grid with 16 ends the rotation about the
+    front is a soft mode with more than one minimum, and at a 100-fold tighter tolerance the two solves
+    ended 0.5 nm apart on one machine but 4.3-5.2 nm apart, 60 pN nm in energy, on another, where round-off
+    picked the minimum.  How many outer iterations the predictor saves is measured in
+    benchmarks/bench_lamellipodium.py, not asserted here."""
+    data = small(count=16, t_end=0.6)
+    sim = tm.Simulation(tm.build(tm.Scene.from_dict(data)))
+    for _ in range(3):  # the relaxation and two steps: the predictor has a velocity
+        sim.step()
+    state = sim.state()
+    assert torch.isfinite(state.processes["translation_predictor"]["last"]).all()
+    plain = _problem_at_the_solve(state, data, False, None)["start"]
+    predicted = _problem_at_the_solve(state, data, True, plain)
+    unpredicted = _problem_at_the_solve(state, data, False, plain)
+    shift = predicted["start"] - plain  # (n1 - 1, n2 + 2, 3)
+    direction = torch.tensor(data["solver"]["translate"], dtype=shift.dtype)
+    along = shift @ direction
+    assert float(along.mean()) > 1.0  # nm: the front advanced in the last steps, so the start moves on
+    assert torch.allclose(shift, along[..., None] * direction, rtol=0, atol=1e-12)  # along the direction only
+    assert float(along.max() - along.min()) < 1e-9  # and rigidly
+    assert torch.equal(predicted["energy"], unpredicted["energy"])
+    assert torch.equal(predicted["gradient"], unpredicted["gradient"])

@@ -12,8 +12,10 @@ this process moves the control points rigidly by
 t the translation direction and c the mean position of the rear boundary along it (the
 offset of the rear plane r . d = c, which the rear penalty leaves free; the re-parametrization
 holds the boundary, so c moves only with the surface).  A rigid translation changes no
-term of the energy but the contacts and the frozen forces' work, so the solve converges to
-the same equilibrium, within its tolerances, from closer: two or three outer iterations.
+term of the energy but the contacts and the frozen forces' work: the solve has the same
+equilibria and reaches one from closer, in two or three outer iterations.  Where a soft mode
+has more than one minimum (the rotation about the front on a coarse grid) the two starts may
+end in different ones (tests/test_predictor.py).
 The first step, and a step after a checkpoint without this process's state, predict nothing.
 """
 from __future__ import annotations

@@ -37,6 +37,17 @@ def test_the_band_order_narrows_the_periodic_grid_and_its_width_is_the_largest_o
     assert width < 0.6 * int(np.abs(natural.row - natural.col).max())  # the periodic wrap spans the matrix
 
 
+def test_the_order_depends_on_the_pattern_alone_and_is_handed_out_as_a_copy():
+    mat = periodic_grid_matrix()
+    perm, width = band_order(mat)
+    perm[:] = 0  # the caller may change what it got
+    again, width_again = band_order(mat * 3.0 + scipy.sparse.identity(mat.shape[0]))  # same pattern, new values
+    assert width_again == width and sorted(again.tolist()) == list(range(mat.shape[0]))
+    assert np.array_equal(again, band_order(mat)[0])
+    narrower = periodic_grid_matrix(reach=1)
+    assert band_order(narrower)[1] < width  # another pattern, another order
+
+
 def test_the_upper_band_holds_the_reordered_upper_triangle_and_the_shift():
     mat = periodic_grid_matrix(n1=8, n2=6, reach=2)
     perm, width = band_order(mat)

@@ -12,12 +12,14 @@ wider bands the sparse LU's fill grows slower than the band's n b^2, so above
 ``BAND_FLOPS`` optim.preconditioner.definite_factor leaves the matrix to SuperLU
 (definite_lu there).
 
-The shift is the same as definite_lu's: tau = shift * mean |diag H| first, then 1e-4,
-1e-3, ... times the mean diagonal, until the factorization exists.  A Cholesky factor
+The shift is definite_lu's (:func:`shifts`, shared): tau = shift * mean |diag H| first, then
+1e-4, 1e-3, ... times the mean diagonal, until the factorization exists.  A Cholesky factor
 of H + tau I exists exactly when it is positive definite, which is what the LDL^T pivots'
 signs test in definite_lu (Sylvester's law of inertia).
 """
 from __future__ import annotations
+
+import functools
 
 import numpy as np
 import scipy.linalg
@@ -39,12 +41,30 @@ def _entries(mat: scipy.sparse.spmatrix) -> tuple[np.ndarray, np.ndarray, np.nda
 
 def band_order(mat: scipy.sparse.spmatrix) -> tuple[np.ndarray, int]:
     """(perm, b): a reverse Cuthill-McKee order of the symmetric ``mat`` (n, n) and the half-bandwidth
-    b = max |pos(i) - pos(j)| over its entries (i, j), pos the inverse of perm."""
-    perm = reverse_cuthill_mckee(scipy.sparse.csr_matrix(mat), symmetric_mode=True).astype(np.int64)
+    b = max |pos(i) - pos(j)| over its entries (i, j), pos the inverse of perm.
+
+    It depends on the pattern alone, which the solve keeps from build to build (optim.hessian.assemble
+    with ``keep``), so the last few patterns' orders are kept (:func:`_pattern_order`).
+    """
+    csc = scipy.sparse.csc_matrix(mat)
+    if not csc.has_canonical_format:  # summed on a copy: the caller's matrix is left as it is
+        csc = csc.copy()
+        csc.sum_duplicates()
+    perm, width = _pattern_order(csc.shape[0], csc.indptr.tobytes(), csc.indices.tobytes())
+    return perm.copy(), width
+
+
+@functools.lru_cache(maxsize=8)
+def _pattern_order(n: int, indptr: bytes, indices: bytes) -> tuple[np.ndarray, int]:
+    """:func:`band_order` of the CSC pattern (n, indptr, indices), int32 or int64 arrays as bytes."""
+    dtype = np.int64 if len(indptr) == 8 * (n + 1) else np.int32
+    ptr, idx = np.frombuffer(indptr, dtype=dtype), np.frombuffer(indices, dtype=dtype)
+    pattern = scipy.sparse.csc_matrix((np.ones(idx.size), idx, ptr), shape=(n, n))
+    perm = reverse_cuthill_mckee(pattern.tocsr(), symmetric_mode=True).astype(np.int64)
     pos = np.empty_like(perm)
-    pos[perm] = np.arange(perm.size)
-    rows, cols, _ = _entries(mat)
-    width = int(np.abs(pos[rows] - pos[cols]).max()) if rows.size else 0
+    pos[perm] = np.arange(n)
+    cols = np.repeat(np.arange(n), np.diff(ptr))
+    width = int(np.abs(pos[idx] - pos[cols]).max()) if idx.size else 0
     return perm, width
 
 
@@ -83,27 +103,34 @@ def upper_band(mat: scipy.sparse.spmatrix, perm: np.ndarray, width: int, tau: fl
     return band
 
 
+def shifts(mat: scipy.sparse.spmatrix, shift: float = 1e-6, max_tries: int = 12):
+    """The absolute shifts tau to try, in order: shift * mean |diag|, then 1e-4, 1e-3, ... times it
+    (a Levenberg-Marquardt schedule); raises LinAlgError when ``max_tries`` were not enough."""
+    diag = mat.diagonal()
+    scale = max(float(np.mean(np.abs(diag))) if diag.size else 1.0, 1e-300)
+    relative = shift
+    for _ in range(max_tries):
+        tau = relative * scale
+        yield tau
+        relative = max(10 * relative, 1e-4)
+    raise np.linalg.LinAlgError(f"no shift up to {tau:.3g} makes the Hessian approximation positive definite")
+
+
 def definite_cholesky(mat: scipy.sparse.spmatrix, shift: float = 1e-6, max_tries: int = 12,
                       order: tuple[np.ndarray, int] | None = None) -> tuple[BandedCholesky, float]:
-    """(factor, tau): the banded Cholesky factor of ``mat + tau I``, tau the first tried shift that makes
-    it positive definite (the schedule of optim.preconditioner.definite_lu).
+    """(factor, tau): the banded Cholesky factor of ``mat + tau I``, tau the first of :func:`shifts` that
+    makes it positive definite.
 
     Args:
         mat: symmetric sparse (n, n).
         shift: the first relative shift (times mean |diag|).
         order: (perm, b) from :func:`band_order`, if already known for this pattern.
     """
-    diag = mat.diagonal()
-    scale = max(float(np.mean(np.abs(diag))) if diag.size else 1.0, 1e-300)
     perm, width = order if order is not None else band_order(mat)
-    relative = shift
-    for _ in range(max_tries):
-        tau = relative * scale
+    for tau in shifts(mat, shift, max_tries):
         band = upper_band(mat, perm, width, tau)  # built again on a retry: cheaper than copying every time
         try:
             factor = scipy.linalg.cholesky_banded(band, overwrite_ab=True, lower=False, check_finite=False)
         except np.linalg.LinAlgError:  # a non-positive pivot: not definite at this shift
-            relative = max(10 * relative, 1e-4)
             continue
         return BandedCholesky(factor, perm), tau
-    raise np.linalg.LinAlgError(f"no shift up to {tau:.3g} makes the Hessian approximation positive definite")

@@ -25,7 +25,7 @@ import scipy.sparse
 import scipy.sparse.linalg
 import torch
 
-from .banded import BAND_FLOPS, band_order, definite_cholesky
+from .banded import BAND_FLOPS, band_order, definite_cholesky, shifts
 from .hessian import block_hessians  # the per-point blocks, one batched pass (also the Newton solver's)
 
 
@@ -40,19 +40,13 @@ def definite_lu(mat: scipy.sparse.spmatrix, shift: float = 1e-6, max_tries: int 
     Returns:
         (lu, tau): the factors (scipy SuperLU) and the absolute shift used.
     """
-    diag = mat.diagonal()
-    scale = max(float(np.mean(np.abs(diag))) if diag.size else 1.0, 1e-300)
     eye = scipy.sparse.identity(mat.shape[0], format="csc")
-    relative = shift
-    for _ in range(max_tries):
-        tau = relative * scale
+    for tau in shifts(mat, shift, max_tries):
         lu = scipy.sparse.linalg.splu((mat + tau * eye).tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
                                       options={"SymmetricMode": True})
         pivots = lu.U.diagonal()
         if np.array_equal(lu.perm_r, lu.perm_c) and bool(np.all(pivots > 0)):
             return lu, tau
-        relative = max(10 * relative, 1e-4)
-    raise np.linalg.LinAlgError(f"no shift up to {tau:.3g} makes the Hessian approximation positive definite")
 
 
 def definite_factor(mat: scipy.sparse.spmatrix, shift: float = 1e-6):

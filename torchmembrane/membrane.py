@@ -39,11 +39,13 @@ class LineSamples:
         conormal: (M, 3) unit vector in the tangent plane, normal to the line and
             pointing into the membrane (towards larger s2 at s2 = 0, smaller at s2 = L2;
             towards larger s2 for an interior line).
+        basis: the basis at the M line points (kept by the membrane: the points are fixed in s).
     """
 
     geometry: Geometry
     tangent: torch.Tensor
     conormal: torch.Tensor
+    basis: PointBasis | None = None
 
     @property
     def points(self) -> torch.Tensor:
@@ -276,7 +278,7 @@ class Membrane(nn.Module):
         along = geo.r2 - (geo.r2 * tangent).sum(-1, keepdim=True) * tangent
         conormal = sgn[:, None] * along / torch.linalg.vector_norm(along, dim=-1, keepdim=True)
         geo = dataclasses.replace(geo, weights=w1 * speed)
-        return LineSamples(geometry=geo, tangent=tangent, conormal=conormal)
+        return LineSamples(geometry=geo, tangent=tangent, conormal=conormal, basis=points)
 
     # ------------------------------------------------------------------ summaries
     def area(self) -> torch.Tensor:

@@ -192,8 +192,8 @@ class Reparametrizer(nn.Module):
         w_shape, w_line = self.fidelity / h**2, self.fidelity / h
         with torch.no_grad():
             old = membrane()
-            old_line = membrane.boundary(self.points_per_cell).geometry
-            line_basis = membrane.point_basis(old_line.params)  # the samples stay at their s
+            line = membrane.boundary(self.points_per_cell)
+            old_line, line_basis = line.geometry, line.basis  # the samples stay at their s
             old_y = membrane.periodic_part()
             log_mean = self.log_area_ratio(old)
             start = float(self.regularity(old, log_mean))

@@ -119,10 +119,10 @@ def test_stop_on_cycle_is_a_solver_option_that_can_be_turned_off():
         SolverConfig(stop_on_cycle="sometimes")
 
 
-def _solve_with_jumping_contact(stop_on_cycle: bool):
-    """The minimal scene with its obstacle 5 nm beyond the sheet, whose contact is made to jump 30 nm back and
-    forth in s1 at every freeze, between two fixed places (as an end's closest point between two places at the
-    band's edge)."""
+def _solve_with_jumping_contact(stop_on_cycle: bool, shift: float = 3.0, **solver):
+    """The minimal scene with its obstacle 5 nm beyond the sheet, whose contact is made to jump 2 ``shift`` (nm)
+    back and forth in s1 at every freeze, between two fixed places (as an end's closest point between two places
+    at the band's edge); ``solver`` updates the scene's [solver]."""
     from pathlib import Path
 
     from torchmembrane.simulation.build import build
@@ -131,7 +131,7 @@ def _solve_with_jumping_contact(stop_on_cycle: bool):
     from torchmembrane.simulation.solver import make_coordinates, make_optimizer, solve
 
     data = load_scene(Path(__file__).resolve().parents[1] / "experiments" / "scenes" / "minimal.toml").to_dict()
-    data["solver"].update(stop_on_cycle=stop_on_cycle, max_outer=8, method="newton")  # as the lamellipodium
+    data["solver"].update(stop_on_cycle=stop_on_cycle, max_outer=8, method="newton", **solver)  # as the lamellipodium
     data["obstacles"][0]["position"][2] = 5.0  # beyond the sheet at z = 0: it pushes
     run = build(Scene.from_dict(data))
     problem, closest, freezes = run.problem, run.problem.contacts, []
@@ -141,9 +141,9 @@ def _solve_with_jumping_contact(stop_on_cycle: bool):
     def jumping():  # two fixed places either side of the first closest point, 6 nm apart in s1
         contact = closest()
         if not places:
-            for shift in (-3.0, 3.0):
+            for side in (-shift, shift):
                 place = contact.params.clone()
-                place[0, 0] += shift
+                place[0, 0] += side
                 places.append(place)
         freezes.append(places[len(freezes) % 2])
         return ContactPoints(problem.membrane.basis.at(freezes[-1]), contact.images)
@@ -199,3 +199,17 @@ def test_contacts_that_jitter_under_a_converged_gradient_are_not_a_cycle():
     assert "cycle" not in summary.reason and summary.grad_norm < 1.6e-4
     summary = _solve_with_jittering_contact("gradient")  # the gradient test ends it at the first freeze with |g| low
     assert summary.converged and summary.outer_iterations <= 3
+
+
+def test_a_contact_that_jitters_below_the_projection_precision_is_no_cycle():
+    """Under a fixed-point tolerance tighter than the closest points are known (distance.PROJECTION_TOL cells), a
+    contact that jitters back and forth below that precision is the projection's stop, not a cycle: a tight solve
+    (the implicit gradient's finite differences) went on stopping as cycling at 1.1e-10 nm moves."""
+    from torchmembrane.distance import PROJECTION_TOL
+
+    h = 20.0  # nm, below the minimal scene's grid spacing (400 nm over 16 cells)
+    shift = 0.2 * PROJECTION_TOL * h  # jumps of 0.4 of the precision
+    summary, freezes = _solve_with_jumping_contact(True, shift, fixed_point_tol=1e-14, grad_tol=1e-14)
+    assert "cycle" not in summary.reason and freezes == 9  # every outer iteration ran
+    summary, _ = _solve_with_jumping_contact(True, 50 * shift, fixed_point_tol=1e-14, grad_tol=1e-14)
+    assert "cycle with period 2" in summary.reason  # jumps of 20 times the precision still are a cycle

@@ -236,7 +236,13 @@ def _objective(membrane, y: torch.Tensor, s: torch.Tensor, obstacles: torch.Tens
     return e, rest, 0.5 * (e * e).sum(-1)
 
 
-def project(membrane, obstacles: torch.Tensor, start: torch.Tensor, steps: int = 12, tol: float = 1e-10) -> torch.Tensor:
+# the projection stops when every Newton step is below this many cells: the closest points it returns are known
+# to about this much of a cell (the last step, not taken), whatever the solve's tolerance asks of them
+PROJECTION_TOL = 1e-10
+
+
+def project(membrane, obstacles: torch.Tensor, start: torch.Tensor, steps: int = 12,
+            tol: float = PROJECTION_TOL) -> torch.Tensor:
     """Parameter points (M, 2) of the closest surface points, by damped Newton (no gradients).
 
     Minimises f(s) = |r(s) - F|^2 / 2 from ``start`` (M, 2): Newton steps where the

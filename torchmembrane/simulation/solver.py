@@ -45,6 +45,7 @@ import math
 
 import torch
 
+from .. import distance as _distance
 from ..optim import PreconditionedLBFGS
 from ..optim.linesearch import backtracking
 from .coordinates import ControlPointCoordinates, NormalCoordinates, TranslatingNormalCoordinates
@@ -106,6 +107,13 @@ def fixed_point_tolerance(problem: QuasistaticProblem, config: SolverConfig) -> 
         grid = problem.membrane.grid
         return config.fixed_point_rel * min(grid.h1, grid.h2)
     return config.fixed_point_tol
+
+
+def cycle_floor(problem: QuasistaticProblem, fixed_tol: float) -> float:
+    """Contact moves up to this (nm) are converged for the cycle test: the fixed point's tolerance, but no less than
+    the closest points' own precision (distance.PROJECTION_TOL cells), below which a move is the projection's stop."""
+    grid = problem.membrane.grid
+    return max(fixed_tol, _distance.PROJECTION_TOL * min(grid.h1, grid.h2))
 
 
 def make_coordinates(problem: QuasistaticProblem, config: SolverConfig):
@@ -255,8 +263,8 @@ def solve(problem: QuasistaticProblem, optimizer, config: SolverConfig, coordina
             loaded = torch.stack([h[1] for h in history]).any(dim=0)  # loaded at any of the freezes compared
             # only while |g| is above its tolerance: contacts that jitter at round-off (1e-7 nm) under a
             # converged gradient are the move test's to judge, as before
-            cycle = (contact_cycle([h[0] for h in history], loaded, float(problem.membrane.grid.x_max), fixed_tol)
-                     if grad > tol else None)
+            cycle = (contact_cycle([h[0] for h in history], loaded, float(problem.membrane.grid.x_max),
+                                   cycle_floor(problem, fixed_tol)) if grad > tol else None)
             cycling = cycling + 1 if cycle is not None else 0
             if cycling == 2:  # twice in a row: a single near-return is not yet a cycle
                 period, back, last = cycle

@@ -29,12 +29,18 @@ from scipy.sparse.csgraph import reverse_cuthill_mckee
 BAND_FLOPS = 1e9  # n b^2 above which SuperLU factorizes instead (measured faster banded up to 9e8: 33 x 49)
 
 
-def _entries(mat: scipy.sparse.spmatrix) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(rows, cols, values) of the stored entries of ``mat``, read off its CSC arrays (duplicates summed)."""
+def _canonical(mat: scipy.sparse.spmatrix) -> scipy.sparse.csc_matrix:
+    """``mat`` as CSC with sorted, summed entries; summed on a copy, so the caller's matrix is left as it is."""
     csc = scipy.sparse.csc_matrix(mat)
     if not csc.has_canonical_format:
         csc = csc.copy()
         csc.sum_duplicates()
+    return csc
+
+
+def _entries(mat: scipy.sparse.spmatrix) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(rows, cols, values) of the stored entries of ``mat``, read off its CSC arrays (duplicates summed)."""
+    csc = _canonical(mat)
     cols = np.repeat(np.arange(csc.shape[1]), np.diff(csc.indptr))
     return csc.indices, cols, csc.data
 
@@ -46,10 +52,7 @@ def band_order(mat: scipy.sparse.spmatrix) -> tuple[np.ndarray, int]:
     It depends on the pattern alone, which the solve keeps from build to build (optim.hessian.assemble
     with ``keep``), so the last few patterns' orders are kept (:func:`_pattern_order`).
     """
-    csc = scipy.sparse.csc_matrix(mat)
-    if not csc.has_canonical_format:  # summed on a copy: the caller's matrix is left as it is
-        csc = csc.copy()
-        csc.sum_duplicates()
+    csc = _canonical(mat)
     perm, width = _pattern_order(csc.shape[0], csc.indptr.tobytes(), csc.indices.tobytes())
     return perm.copy(), width
 

@@ -231,6 +231,7 @@ def solve(problem: QuasistaticProblem, optimizer, config: SolverConfig, coordina
     out = SolveSummary()
     tol = config.grad_tol * force_scale(problem)
     fixed_tol = fixed_point_tolerance(problem, config)
+    cycle_tol = cycle_floor(problem, fixed_tol)  # the cycle test's floor: no less than the projection's precision
     coords = coordinates if coordinates is not None else ControlPointCoordinates(problem.membrane)
     params = coords.parameter
     problem.start_solve()
@@ -263,8 +264,8 @@ def solve(problem: QuasistaticProblem, optimizer, config: SolverConfig, coordina
             loaded = torch.stack([h[1] for h in history]).any(dim=0)  # loaded at any of the freezes compared
             # only while |g| is above its tolerance: contacts that jitter at round-off (1e-7 nm) under a
             # converged gradient are the move test's to judge, as before
-            cycle = (contact_cycle([h[0] for h in history], loaded, float(problem.membrane.grid.x_max),
-                                   cycle_floor(problem, fixed_tol)) if grad > tol else None)
+            cycle = (contact_cycle([h[0] for h in history], loaded, float(problem.membrane.grid.x_max), cycle_tol)
+                     if grad > tol else None)
             cycling = cycling + 1 if cycle is not None else 0
             if cycling == 2:  # twice in a row: a single near-return is not yet a cycle
                 period, back, last = cycle

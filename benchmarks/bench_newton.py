@@ -76,6 +76,10 @@ def main(argv=None) -> None:
 
     P = problem_module.QuasistaticProblem
     timed(P, "closure", "evaluations")
+    from torchmembrane.optim.closure import DeferredClosure  # the solve's closure: forward and backward apart
+
+    timed(DeferredClosure, "evaluate", "evaluations")
+    timed(DeferredClosure, "gradient", "evaluations")
     timed(P, "exact_hessian", "Hessian")
     timed(P, "hessian", "Hessian")
     timed(preconditioner.HessianApproximation, "factorize", "factorization")

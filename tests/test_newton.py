@@ -377,6 +377,66 @@ def test_the_reparametrizer_exact_hessian_is_the_autograd_one(target):
                           atol=1e-9 * float(reference_h.abs().max()))
 
 
+@pytest.mark.parametrize("unknowns", ["control points", "normal", "normal and translation"])
+def test_the_solve_objective_is_the_coordinates_closure_bit_for_bit(stepped, unknowns):
+    """problem.objective(coords), the solve's deferrable closure, gives the value, parts and gradient of
+    coords.closure(problem.closure) to the last bit, for each kind of unknowns (their pull_gradient)."""
+    from torchmembrane.simulation.coordinates import ControlPointCoordinates, TranslatingNormalCoordinates
+
+    problem, normal = stepped
+    coords = {"control points": ControlPointCoordinates(problem.membrane), "normal": normal,
+              "normal and translation": TranslatingNormalCoordinates(problem.membrane, (0.0, 1.0, 0.0))}[unknowns]
+    params, x0 = coords.parameter, problem.membrane.control_points.detach().clone()
+    with torch.no_grad():  # away from the base, so that the gradient's map to the unknowns matters
+        params.add_(1e-2 * torch.randn(params.shape, generator=torch.Generator().manual_seed(1), dtype=params.dtype))
+    try:
+        total, parts = coords.closure(problem.closure)
+        grad = params.grad.clone()
+        params.grad = None
+        objective = problem.objective(coords)
+        total2, parts2 = objective()
+        assert torch.equal(total, total2) and parts.keys() == parts2.keys()
+        assert all(torch.equal(parts[k], parts2[k]) for k in parts)
+        assert torch.equal(grad, params.grad) and float(grad.abs().max()) > 0
+        out = objective.evaluate()  # the forward pass alone leaves no gradient behind until asked
+        assert problem.membrane.control_points.grad is None and torch.equal(out[0].detach(), total)
+        objective.gradient(out)
+        assert torch.equal(grad, params.grad)
+    finally:  # the module's fixture as it was
+        with torch.no_grad():
+            problem.membrane.control_points.copy_(x0)
+            if unknowns != "control points":
+                params.zero_()
+
+
+def test_a_deferred_newton_step_takes_the_step_of_the_plain_closure():
+    """_newton_step with a DeferredClosure lands where the plain closure does, after the same evaluations,
+    and leaves no gradient behind (the solve re-freezes and evaluates before it reads one)."""
+    from types import SimpleNamespace
+
+    from torchmembrane.optim.closure import DeferredClosure
+    from torchmembrane.simulation.solver import _newton_step
+
+    target = torch.tensor([1.0, -2.0], dtype=torch.float64)
+    ends = {}
+    for kind in ("plain", "deferred"):
+        x = torch.nn.Parameter(torch.zeros(2, dtype=torch.float64))
+        coords = SimpleNamespace(parameter=x)
+
+        def forward():
+            x.grad = None
+            return (x - target).pow(4).sum() + (x - target).pow(2).sum(), {}  # t = 1 overshoots: backtracking
+
+        closure = DeferredClosure(forward, lambda loss: loss.backward())
+        energy = float(closure()[0])
+        step = _newton_step(lambda g: 0.5 * g, coords, closure if kind == "deferred" else (lambda: closure()),
+                            energy)
+        ends[kind] = (x.detach().clone(), step, x.grad)
+    (x_p, s_p, g_p), (x_d, s_d, g_d) = ends["plain"], ends["deferred"]
+    assert torch.equal(x_p, x_d) and s_p == s_d and s_p.converged and s_p.line_search_steps > 1
+    assert g_p is not None and g_d is None
+
+
 def test_a_failed_newton_line_search_restores_the_point():
     """A Newton step whose trial points all have non-finite energies ends with the start restored."""
     from types import SimpleNamespace

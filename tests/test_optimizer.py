@@ -52,6 +52,40 @@ def test_rosenbrock_converges():
     assert res.energy < 1e-12 and res.energy_start > 1
 
 
+def test_a_deferred_closure_backpropagates_accepted_points_only_and_changes_no_bit():
+    """With optim.closure.DeferredClosure the line search's trials run the forward pass alone and only
+    the accepted one backpropagates: on Rosenbrock (whose full steps are often rejected) the iterates,
+    energies and counts are bit for bit those of the plain closure, with fewer backward passes."""
+    from torchmembrane.optim.closure import DeferredClosure
+
+    start = torch.tensor([-1.2, 1.0, -0.5, 0.8], dtype=torch.float64)
+    runs = {}
+    for kind in ("plain", "deferred"):
+        x = start.clone().requires_grad_(True)
+        backward_passes = {"n": 0}
+
+        def forward():
+            x.grad = None
+            loss = rosenbrock(x)
+            return loss, {"f": loss}
+
+        def backward(loss):
+            backward_passes["n"] += 1
+            loss.backward()
+
+        deferred = DeferredClosure(forward, backward)
+        closure = deferred if kind == "deferred" else lambda: deferred()  # the plain one hides the split
+        opt = PreconditionedLBFGS([x], max_iter=40, grad_tol_abs=1e-9, grad_tol=0)
+        opt.step(closure)
+        runs[kind] = (x.detach().clone(), x.grad.clone(), opt.last_result, backward_passes["n"])
+    (x_p, g_p, r_p, b_p), (x_d, g_d, r_d, b_d) = runs["plain"], runs["deferred"]
+    assert torch.equal(x_p, x_d) and torch.equal(g_p, g_d)  # the accepted point's gradient is in .grad
+    assert (r_p.energy, r_p.iterations, r_p.evaluations) == (r_d.energy, r_d.iterations, r_d.evaluations)
+    rejected = r_p.evaluations - r_p.iterations - 1  # trials beyond the start and one per iteration
+    assert rejected > 0, "Rosenbrock should reject some full steps"
+    assert b_p == r_p.evaluations and b_d == r_d.evaluations - rejected
+
+
 def test_exact_preconditioner_solves_a_quadratic_in_one_iteration():
     gen = torch.Generator().manual_seed(0)
     m = torch.randn(20, 20, generator=gen, dtype=torch.float64)

@@ -14,6 +14,8 @@ restores them and re-raises; a zero gradient at the start returns at once.
 
 Like ``torch.optim.LBFGS``, ``step(closure)`` returns the loss (here the final one,
 detached); what the solve did is in ``optimizer.last_result`` (a :class:`SolveResult`).
+With an optim.closure.DeferredClosure the line search's trials run the forward pass alone
+and only the accepted one backpropagates, bit for bit as a plain closure would.
 """
 from __future__ import annotations
 
@@ -23,6 +25,7 @@ from collections.abc import Callable
 
 import torch
 
+from .closure import DeferredClosure
 from .linesearch import backtracking
 
 
@@ -211,13 +214,16 @@ class PreconditionedLBFGS(torch.optim.Optimizer):
         counts = {"evaluations": 0}
         self.last_result = None
 
-        def evaluate():
+        deferred = isinstance(closure, DeferredClosure)  # trials backpropagate only once accepted
+
+        def evaluate(gradient: bool = True):
             with torch.enable_grad():
-                out = closure()
+                out = closure() if gradient or not deferred else closure.evaluate()
             counts["evaluations"] += 1
+            counts["pending"] = None if gradient or not deferred else out  # its backward, if accepted
             loss, parts = out if isinstance(out, tuple) else (out, {})
             counts["loss"] = torch.as_tensor(loss).detach()  # the tensor behind the float returned
-            return float(loss), {k: float(v) for k, v in parts.items()}
+            return float(counts["loss"]), {k: float(torch.as_tensor(v).detach()) for k, v in parts.items()}
 
         x0 = self._gather()
         f, parts0 = self._start(evaluate, x0)
@@ -247,7 +253,7 @@ class PreconditionedLBFGS(torch.optim.Optimizer):
 
             def phi(t):
                 self._assign(x + t * d)
-                value, trial_parts = evaluate()
+                value, trial_parts = evaluate(gradient=False)
                 trial["parts"] = trial_parts  # backtracking returns on the accepted evaluation
                 trial["loss"] = counts["loss"]
                 return value
@@ -264,6 +270,8 @@ class PreconditionedLBFGS(torch.optim.Optimizer):
                 self.reset()
                 return finish(False, f"line search failed: {ls.reason}")
             parts = trial["parts"]
+            if counts["pending"] is not None:  # the accepted trial was the last evaluated: its gradient now
+                closure.gradient(counts.pop("pending"))
             g_new = self._gather_grad()
             s = ls.step * d
             self._remember(s, g_new - g)

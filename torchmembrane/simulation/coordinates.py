@@ -62,6 +62,12 @@ class ControlPointCoordinates(nn.Module):
     def rebase(self) -> None:
         """Nothing to do: the unknowns are the control points."""
 
+    def apply(self) -> None:
+        """Nothing to do: the control points are the unknowns."""
+
+    def pull_gradient(self) -> None:
+        """Nothing to do: ``control_points.grad`` is the unknowns' gradient."""
+
     def closure(self, inner):
         """``inner`` evaluates and backpropagates into the control points; returned as is."""
         return inner()
@@ -108,12 +114,16 @@ class NormalCoordinates(nn.Module):
         """Set the membrane's control points to X^base + w nu."""
         self.membrane.control_points.copy_(self.base + self.w[..., None] * self.normals)
 
+    def pull_gradient(self) -> None:
+        """w.grad = nu . dE/dX from ``control_points.grad`` (zero where it is None)."""
+        grad = self.membrane.control_points.grad
+        self.w.grad = dot(grad, self.normals) if grad is not None else torch.zeros_like(self.w)
+
     def closure(self, inner):
         """Apply w, run ``inner`` (which fills ``control_points.grad``) and set w.grad = nu . dE/dX."""
         self.apply()
         out = inner()
-        grad = self.membrane.control_points.grad
-        self.w.grad = dot(grad, self.normals) if grad is not None else torch.zeros_like(self.w)
+        self.pull_gradient()
         return out
 
     def directions(self) -> torch.Tensor:
@@ -233,16 +243,20 @@ class TranslatingNormalCoordinates(NormalCoordinates):
         rigid = torch.einsum("k,kabc->abc", self.u[-self.modes:], self._fields)
         self.membrane.control_points.copy_(self.base + self.w[..., None] * self.normals + rigid)
 
-    def closure(self, inner):
-        """Apply u, run ``inner`` and set u.grad = (nu . dE/dX, M_k . dE/dX for every mode k)."""
-        self.apply()
-        out = inner()
+    def pull_gradient(self) -> None:
+        """u.grad = (nu . dE/dX, M_k . dE/dX for every mode k) from ``control_points.grad``."""
         grad = self.membrane.control_points.grad
         if grad is None:
             self.u.grad = torch.zeros_like(self.u)
         else:
             modes = (self._fields * grad).sum((1, 2, 3))
             self.u.grad = torch.cat([dot(grad, self.normals).reshape(-1), modes])
+
+    def closure(self, inner):
+        """Apply u, run ``inner`` and set u.grad = (nu . dE/dX, M_k . dE/dX for every mode k)."""
+        self.apply()
+        out = inner()
+        self.pull_gradient()
         return out
 
     def translation_column(self, problem) -> tuple[torch.Tensor, torch.Tensor]:

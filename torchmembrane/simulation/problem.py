@@ -36,6 +36,7 @@ from ..geometry.basis import PointBasis
 from ..geometry.surface import Geometry, geometry_from_derivatives
 from ..membrane import Membrane
 from ..obstacles import Obstacles
+from ..optim.closure import DeferredClosure
 from ..optim.closed_form import invariant_blocks, invariant_derivatives, invariants, surface_hessian
 from ..optim.hessian import (assemble, block_hessians, element_index, element_points, mode_coupling, point_hessian,
                              reduce_matrix)
@@ -269,6 +270,20 @@ class QuasistaticProblem(nn.Module):
         for name in self.energy.terms:
             self.counts[name] += 1
         return self.energy(self.inputs(geo))
+
+    def objective(self, coordinates) -> DeferredClosure:
+        """The solve's closure over the unknowns of ``coordinates`` (simulation.coordinates), its backward
+        pass deferrable (optim.closure): calling it is ``coordinates.closure(self.closure)``."""
+        def forward():
+            coordinates.apply()
+            self.membrane.zero_grad(set_to_none=True)
+            return self()
+
+        def backward(total):
+            total.backward()
+            coordinates.pull_gradient()
+
+        return DeferredClosure(forward, backward)
 
     def closure(self):
         """For the optimizer: zero the gradient, evaluate, backpropagate; returns (total, parts)."""

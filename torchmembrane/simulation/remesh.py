@@ -52,6 +52,7 @@ from ..geometry.surface import Geometry
 from ..geometry.vectors import dot
 from ..membrane import Membrane
 from ..optim import PreconditionedLBFGS
+from ..optim.closure import DeferredClosure
 from ..optim.closed_form import metric_blocks, metric_derivatives
 from ..optim.hessian import assemble, element_index, element_points, identity_element_matrices
 from ..optim.preconditioner import HessianApproximation, isotropic_point_gram, local_hessian_preconditioner
@@ -207,11 +208,11 @@ class Reparametrizer(nn.Module):
             boundary = edge_hold_penalty(moved, torch.zeros_like(moved), old_line.weights, 0.5 * w_line)
             return self.regularity(geo, log_mean) + shape_term(geo) + boundary
 
-        def closure():
+        def forward():
             membrane.zero_grad(set_to_none=True)
-            value = objective()
-            value.backward()
-            return value.detach()
+            return objective()
+
+        closure = DeferredClosure(forward, lambda value: value.backward())  # rejected trials skip the backward
 
         def local_energy(derivs):
             geo = membrane.geometry_from_periodic(derivs)

@@ -47,6 +47,7 @@ import torch
 
 from .. import distance as _distance
 from ..optim import PreconditionedLBFGS
+from ..optim.closure import DeferredClosure
 from ..optim.linesearch import backtracking
 from .coordinates import ControlPointCoordinates, NormalCoordinates, TranslatingNormalCoordinates
 from .problem import QuasistaticProblem, parameter_moves
@@ -163,6 +164,10 @@ def _newton_step(apply, coords, closure, energy: float, settled: bool = False) -
     With ``settled`` (the contacts moved no more than the fixed-point tolerance at the last freeze), a step
     whose predicted decrease is round-off (ROUNDOFF_ULPS) is taken whole if the energy rises by no more and
     |g| at least halves; otherwise, and always while the contacts move, backtracking judges it.
+
+    With an optim.closure.DeferredClosure the trials run their forward pass alone; the settled test
+    backpropagates its trial, and a step accepted by backtracking returns with ``params.grad`` None (the
+    solve re-freezes and evaluates before it reads a gradient).
     """
     params = coords.parameter
     g = params.grad.detach().reshape(-1).clone()
@@ -172,20 +177,35 @@ def _newton_step(apply, coords, closure, energy: float, settled: bool = False) -
         d, slope = -g, -float(torch.dot(g, g))
     start = params.detach().clone()
 
+    deferred = isinstance(closure, DeferredClosure)  # a trial backpropagates only once accepted
+    pending = []
+
     def phi(t: float) -> float:
         with torch.no_grad():
             params.copy_(start + t * d.view_as(params))
-        return float(closure()[0])
+        if not deferred:
+            return float(closure()[0])
+        pending[:] = [closure.evaluate()]
+        return float(pending[0][0].detach())
+
+    def accept() -> None:  # the gradient at the last trial, the accepted one
+        if pending:
+            closure.gradient(pending.pop())
 
     extra, noise = 0, ROUNDOFF_ULPS * math.ulp(abs(energy))
     if settled and -slope <= noise:  # the decrease is round-off: the gradient judges the step
         value, extra = phi(1.0), 1
+        accept()
         grad = params.grad
         if (math.isfinite(value) and value <= energy + noise and grad is not None
                 and float(grad.abs().max()) <= 0.5 * float(g.abs().max())):
             return _Inner(True, 1, 1, 1, value)
     ls = backtracking(phi, energy, slope, step=1.0)
-    if not ls.ok:
+    if ls.ok:  # the solve freezes and evaluates anew before it reads a gradient: none is computed here
+        if deferred:
+            pending.clear()
+            params.grad = None
+    else:
         with torch.no_grad():
             params.copy_(start)
         closure()
@@ -236,8 +256,7 @@ def solve(problem: QuasistaticProblem, optimizer, config: SolverConfig, coordina
     params = coords.parameter
     problem.start_solve()
 
-    def closure():
-        return coords.closure(problem.closure)
+    closure = problem.objective(coords)  # coords.closure(problem.closure), its backward deferrable
 
     preconditioned = hasattr(optimizer, "set_preconditioner")
     hessian, inner, moved = None, None, math.inf

@@ -232,3 +232,25 @@ def test_ends_that_stall_on_rounding_leave_the_projection_without_holding_the_ot
     assert float((s - s0).abs().max()) < 1e-6  # every point at its closest point
     assert len(calls) < 60, len(calls)
     assert min(calls) < 200  # the later evaluations are of the points still iterating only
+    # the halvings evaluate the points whose f grew alone: 895 points in all here, where evaluating every point
+    # still going at each halving took 7784
+    assert sum(calls) < 5 * 200, sum(calls)
+
+
+def test_a_converged_point_takes_its_last_step_and_leaves_the_projection():
+    """Each point stops once its Newton step is below distance.PROJECTION_TOL cells, after taking that step
+    unevaluated: it ends at its closest point to round-off (4.5e-13 nm here; 7.6e-9 nm, the tolerance itself,
+    when the last step is dropped), and the points that converge late are evaluated alone."""
+    mem = perturbed_membrane(7, 9, x_max=500.0, L2=800.0, amplitude=20.0, seed=1)
+    g = torch.Generator().manual_seed(0)
+    s0 = torch.rand(200, 2, generator=g, dtype=torch.float64) * torch.tensor([500.0, 700.0]) + torch.tensor([0.0, 50.0])
+    with torch.no_grad():
+        geo = mem.evaluate(s0)
+        points = geo.points + 3.0 * geo.normals
+    start = s0 + torch.randn(200, 2, generator=g, dtype=torch.float64) * 3.0
+    calls = []
+    at = mem.basis.at
+    mem.basis.at = lambda s: calls.append(len(s)) or at(s)
+    s = project(mem, points, start)
+    assert float((s - s0).abs().max()) < 1e-11
+    assert calls[0] == 200 and calls[-1] < 200, calls  # the last evaluation is of the late points only

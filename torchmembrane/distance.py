@@ -236,8 +236,14 @@ def _objective(membrane, y: torch.Tensor, s: torch.Tensor, obstacles: torch.Tens
     return e, rest, 0.5 * (e * e).sum(-1)
 
 
-# the projection stops when every Newton step is below this many cells: the closest points it returns are known
-# to about this much of a cell (the last step, not taken), whatever the solve's tolerance asks of them
+def _clamped(s: torch.Tensor, l2: float) -> torch.Tensor:
+    """Parameter points (M, 2) with s2 clamped to [0, L2] (s1 is periodic, left as it is)."""
+    return torch.stack([s[:, 0], s[:, 1].clamp(0.0, l2)], -1)
+
+
+# a point of the projection stops when its Newton step is below this many cells (and takes it): the closest points
+# it returns are known to this much of a cell or better (save a stalled point, or one still moving after the last
+# allowed step), whatever the solve's tolerance asks of them
 PROJECTION_TOL = 1e-10
 
 
@@ -251,10 +257,13 @@ def project(membrane, obstacles: torch.Tensor, start: torch.Tensor, steps: int =
     step pointing out, a one-dimensional step in s1); s1 is free (the membrane is
     periodic).  ``obstacles`` (M, 3) must be the images nearest to ``start``.
 
-    The iteration stops when every step is below ``tol`` cells.  A point leaves it early
+    A point stops once its step is below ``tol`` cells (that last step is taken unevaluated:
+    Newton's error after it is of the order of its square), and early
     when eight halvings did not keep its f from growing (stalled: from an unchanged s its
-    next step would be the same, so it would only hold the others back); only the points
-    still iterating are evaluated.
+    next step would be the same, so it would only hold the others back).  Only the points
+    still iterating are evaluated, and in the halvings only those whose f grew: with a
+    thousand barbed ends a few stalled or slow points had every point evaluated up to
+    eight times a step, most of a lamellipodium's projection (docs/model.md).
     """
     grid = membrane.grid
     step_max = min(grid.h1, grid.h2)
@@ -278,18 +287,29 @@ def project(membrane, obstacles: torch.Tensor, start: torch.Tensor, steps: int =
             ds2 = torch.where(outward, torch.zeros_like(ds2), ds2)
             ds = torch.stack([ds1, ds2], -1)  # (A, 2)
             length = torch.linalg.vector_norm(ds, dim=-1)
-            if length.max().item() <= tol * step_max:
-                break
+            going = length > tol * step_max
+            if not bool(going.all()):  # the others have converged: their last step (Newton's, below tol) is taken
+                done = ~going
+                s[active[done]] = _clamped(sa[done] + ds[done], grid.L2)
+                if not bool(going.any()):
+                    break
+                active, sa, fa, ds, length, f = active[going], sa[going], fa[going], ds[going], length[going], f[going]
             ds = ds * torch.clamp(step_max / length.clamp_min(1e-300), max=1.0)[:, None]
             t = torch.ones_like(f)
-            for _ in range(8):  # halve the step of every point whose f grew
-                trial = sa + t[:, None] * ds
-                trial = torch.stack([trial[:, 0], trial[:, 1].clamp(0.0, grid.L2)], -1)
-                trial_e, trial_d, trial_f = _objective(membrane, y, trial, fa)
-                ok = trial_f <= f * (1 + 1e-12) + slack  # rounding must not stall converged points
+            trial = _clamped(sa + ds, grid.L2)
+            trial_e, (*trial_d,), trial_f = _objective(membrane, y, trial, fa)
+            ok = trial_f <= f * (1 + 1e-12) + slack  # rounding must not stall converged points
+            for _ in range(7):  # halve the step of every point whose f grew: those alone are evaluated again
                 if bool(ok.all()):
                     break
-                t = torch.where(ok, t, 0.5 * t)
+                redo = torch.nonzero(~ok)[:, 0]
+                t[redo] = 0.5 * t[redo]
+                trial[redo] = _clamped(sa[redo] + t[redo, None] * ds[redo], grid.L2)
+                redo_e, redo_d, redo_f = _objective(membrane, y, trial[redo], fa[redo])
+                trial_e[redo], trial_f[redo] = redo_e, redo_f
+                for kept, new in zip(trial_d, redo_d):
+                    kept[redo] = new
+                ok[redo] = redo_f <= f[redo] * (1 + 1e-12) + slack
             s[active] = torch.where(ok[:, None], trial, sa)
             if not bool(ok.all()):  # the stalled points keep their s
                 active, trial, fa = active[ok], trial[ok], fa[ok]

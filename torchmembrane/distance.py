@@ -241,9 +241,8 @@ def _clamped(s: torch.Tensor, l2: float) -> torch.Tensor:
     return torch.stack([s[:, 0], s[:, 1].clamp(0.0, l2)], -1)
 
 
-# a point of the projection stops when its Newton step is below this many cells (and takes it): the closest points
-# it returns are known to this much of a cell or better (save a stalled point, or one still moving after the last
-# allowed step), whatever the solve's tolerance asks of them
+# the projection stops when every Newton step is below this many cells: the closest points it returns are known
+# to about this much of a cell (the last step, not taken), whatever the solve's tolerance asks of them
 PROJECTION_TOL = 1e-10
 
 
@@ -257,13 +256,12 @@ def project(membrane, obstacles: torch.Tensor, start: torch.Tensor, steps: int =
     step pointing out, a one-dimensional step in s1); s1 is free (the membrane is
     periodic).  ``obstacles`` (M, 3) must be the images nearest to ``start``.
 
-    A point stops once its step is below ``tol`` cells (that last step is taken unevaluated:
-    Newton's error after it is of the order of its square), and early
+    The iteration stops when every step is below ``tol`` cells.  A point leaves it early
     when eight halvings did not keep its f from growing (stalled: from an unchanged s its
     next step would be the same, so it would only hold the others back).  Only the points
     still iterating are evaluated, and in the halvings only those whose f grew: with a
-    thousand barbed ends a few stalled or slow points had every point evaluated up to
-    eight times a step, most of a lamellipodium's projection (docs/model.md).
+    thousand barbed ends a few such points had every point evaluated up to eight times a
+    step, most of a lamellipodium's projection (docs/model.md).
     """
     grid = membrane.grid
     step_max = min(grid.h1, grid.h2)
@@ -287,13 +285,8 @@ def project(membrane, obstacles: torch.Tensor, start: torch.Tensor, steps: int =
             ds2 = torch.where(outward, torch.zeros_like(ds2), ds2)
             ds = torch.stack([ds1, ds2], -1)  # (A, 2)
             length = torch.linalg.vector_norm(ds, dim=-1)
-            going = length > tol * step_max
-            if not bool(going.all()):  # the others have converged: their last step (Newton's, below tol) is taken
-                done = ~going
-                s[active[done]] = _clamped(sa[done] + ds[done], grid.L2)
-                if not bool(going.any()):
-                    break
-                active, sa, fa, ds, length, f = active[going], sa[going], fa[going], ds[going], length[going], f[going]
+            if length.max().item() <= tol * step_max:  # the converged points step on until the last has
+                break  # converged: the residual of an implicit gradient's local root reads them to 1e-10 pN
             ds = ds * torch.clamp(step_max / length.clamp_min(1e-300), max=1.0)[:, None]
             t = torch.ones_like(f)
             trial = _clamped(sa + ds, grid.L2)

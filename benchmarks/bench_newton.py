@@ -75,7 +75,6 @@ def main(argv=None) -> None:
         setattr(owner, name, wrapper)
 
     P = problem_module.QuasistaticProblem
-    timed(P, "closure", "evaluations")
     from torchmembrane.optim.closure import DeferredClosure  # the solve's closure: forward and backward apart
 
     timed(DeferredClosure, "evaluate", "evaluations")

@@ -297,8 +297,9 @@ def project(membrane, obstacles: torch.Tensor, start: torch.Tensor, steps: int =
                     break
                 redo = torch.nonzero(~ok)[:, 0]
                 t[redo] = 0.5 * t[redo]
-                trial[redo] = _clamped(sa[redo] + t[redo, None] * ds[redo], grid.L2)
-                redo_e, redo_d, redo_f = _objective(membrane, y, trial[redo], fa[redo])
+                redo_s = _clamped(sa[redo] + t[redo, None] * ds[redo], grid.L2)
+                trial[redo] = redo_s
+                redo_e, redo_d, redo_f = _objective(membrane, y, redo_s, fa[redo])
                 trial_e[redo], trial_f[redo] = redo_e, redo_f
                 for kept, new in zip(trial_d, redo_d):
                     kept[redo] = new

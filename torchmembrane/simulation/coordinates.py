@@ -120,7 +120,7 @@ class NormalCoordinates(nn.Module):
         self.w.grad = dot(grad, self.normals) if grad is not None else torch.zeros_like(self.w)
 
     def closure(self, inner):
-        """Apply w, run ``inner`` (which fills ``control_points.grad``) and set w.grad = nu . dE/dX."""
+        """Apply the unknowns, run ``inner`` (which fills ``control_points.grad``) and pull it to them (:meth:`pull_gradient`)."""
         self.apply()
         out = inner()
         self.pull_gradient()
@@ -251,13 +251,6 @@ class TranslatingNormalCoordinates(NormalCoordinates):
         else:
             modes = (self._fields * grad).sum((1, 2, 3))
             self.u.grad = torch.cat([dot(grad, self.normals).reshape(-1), modes])
-
-    def closure(self, inner):
-        """Apply u, run ``inner`` and set u.grad = (nu . dE/dX, M_k . dE/dX for every mode k)."""
-        self.apply()
-        out = inner()
-        self.pull_gradient()
-        return out
 
     def translation_column(self, problem) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, K): V^T H_X M (C, modes) and M^T H_X M (modes, modes), one Hessian-vector product per mode.

@@ -185,7 +185,7 @@ def _newton_step(apply, coords, closure, energy: float, settled: bool = False) -
             params.copy_(start + t * d.view_as(params))
         if not deferred:
             return float(closure()[0])
-        pending[:] = [closure.evaluate()]
+        pending[:] = [closure.evaluate()]  # (total, parts), the solve's objective
         return float(pending[0][0].detach())
 
     def accept() -> None:  # the gradient at the last trial, the accepted one

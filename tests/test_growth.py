@@ -10,6 +10,7 @@ import torch
 
 import torchmembrane as tm
 from torchmembrane.filaments import ActinConfig, polymerization_rate
+from torchmembrane.filaments import growth
 from torchmembrane.filaments.growth import (ContactLaw, GrowthTerm, dissipation, dissipation_curvature,
                                             dissipation_slope, optimal_growth)
 from torchmembrane.energies import EnergyInputs
@@ -31,17 +32,62 @@ def test_the_dissipation_s_derivatives_are_its_slope_and_curvature():
 
 
 def test_the_optimal_growth_is_backward_euler_at_the_force_of_the_grown_end():
-    d = torch.tensor([0.0, 3.0, -1.0, 2.5, 50.0, 0.5], dtype=F64)
-    c = torch.tensor([1.0, 0.7, 1.0, 1.0, 1.0, -0.4], dtype=F64)
-    tethered = torch.tensor([False, False, False, True, False, False])
+    # the last end is stalled deep inside (d = -30 nm, 60 pN): g ~ 1e-104 nm, which a bisection in g left at 1e-17
+    d = torch.tensor([0.0, 3.0, -1.0, 2.5, 50.0, 0.5, -30.0], dtype=F64)
+    c = torch.tensor([1.0, 0.7, 1.0, 1.0, 1.0, -0.4, 1.0], dtype=F64)
+    tethered = torch.tensor([False, False, False, True, False, False, False])
     g, _ = optimal_growth(LAW, d, tethered, c, DT, CONFIG)
     l = CONFIG.monomer_length
     force = LAW.force(d - c * g, tethered)
     rate = polymerization_rate(force, l * c, CONFIG.k_p_max, CONFIG.gamma, CONFIG.f_stall, CONFIG.kT)
-    assert torch.allclose(g / DT, l * rate, rtol=1e-9)
+    assert torch.allclose(g / DT, l * rate, rtol=1e-9, atol=0.0)  # atol 0: the stalled end too
     free = DT * l * CONFIG.k_p_max
     assert float(g[0]) < 0.1 * free and 0.5 * CONFIG.f_stall < float(force[0]) < 1.5 * CONFIG.f_stall  # stalled
     assert float(g[4]) == pytest.approx(free * 0.9707, rel=1e-4)  # far: the free growth, F = 0
+
+
+def _random_ends(m: int, seed: int):
+    gen = torch.Generator().manual_seed(seed)
+    span = DT * CONFIG.monomer_length * CONFIG.k_p_max
+    d = 15.0 * torch.randn(m, generator=gen, dtype=F64)
+    c = 1.6 * torch.rand(m, generator=gen, dtype=F64) - 0.6  # some ends point away from the membrane
+    tethered = torch.rand(m, generator=gen) < 0.6
+    base = span * torch.rand(m, generator=gen, dtype=F64) * (torch.rand(m, generator=gen) < 0.5)
+    return d, c, tethered, base
+
+
+@pytest.mark.parametrize("mu_push", [1.0, 1000.0])
+def test_the_optimal_growth_is_the_global_minimum_of_a_grid_search_within_twenty_iterations(monkeypatch, mu_push):
+    # random ends, many tethered near their cap, where phi(x) = e(d - c x) + Psi(base + x) can have a minimum on
+    # either side of the cap's jump; twenty iterations at most (a bisection of the bracket takes 50 to 1e-12)
+    monkeypatch.setattr(growth, "NEWTON_ITERATIONS", 20)
+    law = ContactLaw(mu_push=mu_push, mu_tether=1.0, f_max=2.0)
+    d, c, tethered, base = _random_ends(400, seed=3)
+    x, _ = optimal_growth(law, d, tethered, c, DT, CONFIG, base)
+    span = DT * CONFIG.monomer_length * CONFIG.k_p_max
+    g = torch.linspace(0.0, span, 100001, dtype=F64)[1:-1, None]  # (G, 1) total growths
+    grid = (law.energy(d - c * (g - base), tethered.expand(g.shape[0], -1)) + dissipation(g, c, DT, CONFIG)).min(0)
+    found = law.energy(d - c * x, tethered) + dissipation(base + x, c, DT, CONFIG)
+    assert float((found - grid.values).max()) <= 1e-9  # no grid point lower
+
+
+def test_of_two_balancing_growths_the_lower_minimum_is_taken():
+    # a tethered end pointing away (c < 0) within the tether's range: growth pulls it to the cap, where the
+    # tether lets go (F jumps down by |c| F_max); phi has a minimum on either side (found by a bisection's
+    # order among them before), and the lower one is taken
+    law = ContactLaw(mu_push=1.0, mu_tether=1.0, f_max=2.0)
+    d, c = torch.tensor([0.9515310770048062], dtype=F64), torch.tensor([-0.39907440989384646], dtype=F64)
+    tethered = torch.tensor([True])
+    span = DT * CONFIG.monomer_length * CONFIG.k_p_max
+    g = torch.linspace(0.0, span, 400001, dtype=F64)[1:-1, None]
+    slope = (dissipation_slope(g, c, DT, CONFIG) - c * law.slope(d - c * g, tethered))[:, 0]
+    ups = torch.nonzero((slope[:-1] < 0) & (slope[1:] >= 0))[:, 0]
+    assert ups.numel() == 2  # two local minima
+    phi = lambda growth_: law.energy(d - c * growth_, tethered) + dissipation(growth_, c, DT, CONFIG)
+    minima = g[ups, 0]
+    best = minima[torch.argmin(phi(minima[:, None])[:, 0])]
+    x, _ = optimal_growth(law, d, tethered, c, DT, CONFIG)
+    assert float(x[0]) == pytest.approx(float(best), abs=2 * span / 400000)
 
 
 def _set(term, cosine, coupled):

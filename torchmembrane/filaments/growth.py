@@ -19,8 +19,8 @@ end at distance d, is
     Psi'(g) = c e'(d - c g)   <=>   g / dt = l k_p(F),  F = -e'(d - c g),
 
 the paper's rate law at the force of the grown end: backward Euler, coupled to the membrane.
-g is eliminated per end: :func:`optimal_growth` solves the scalar equation by bisection
-(vectorized over the ends), and the term's energy is
+g is eliminated per end: :func:`optimal_growth` solves the scalar equation by a safeguarded
+Newton iteration in the logit of g (vectorized over the ends), and the term's energy is
 
     E_i(d) = e(d - c g~(d)) + Psi(g~(d)) - e(d),   g~(d) = g* + s (d - d0),  s = dg*/dd,
 
@@ -49,7 +49,9 @@ from ..process import Event, Process, StepContext
 from .config import ActinConfig
 from .rates import contact_force
 
-BISECTIONS = 60  # the bracket (0, dt v_max) shrinks to dt v_max 2^-60
+U_LOW, U_HIGH = -700.0, 37.0  # optimal_growth's bracket in the logit u: sigma(-700) = 1e-304, sigma(37) = 1 - 1e-16
+NEWTON_ITERATIONS = 100  # at most; a Newton step that leaves the bracket bisects it (737 / 2^50 ~ 1e-12)
+NEWTON_TOL = 1e-12  # stop once every step in u is below this, relative to 1 + |u| (the next would be ~1e-24)
 
 
 def _entropy(v: torch.Tensor, v_max: float) -> torch.Tensor:
@@ -111,6 +113,13 @@ class ContactLaw:
         """e'(d) (M,), pN."""
         return -self.force(d, tethered)
 
+    def cap_distance(self, d: torch.Tensor, tethered: torch.Tensor) -> torch.Tensor:
+        """(M,) the distance F_max / k at which a tethered end's tether lets go (e' falls to 0), inf elsewhere."""
+        inf = torch.full_like(d, math.inf)
+        if self.mu_tether is None:
+            return inf
+        return torch.where(tethered, self.f_max / self.mu_tether, inf)
+
     def curvature(self, d: torch.Tensor, tethered: torch.Tensor) -> torch.Tensor:
         """e''(d) (M,), pN/nm."""
         c = torch.where(d < 0, 2 * self.mu_push, 0.0).to(d)
@@ -120,26 +129,102 @@ class ContactLaw:
         return c
 
 
+def _balance(law: ContactLaw, u: torch.Tensor, d: torch.Tensor, tethered: torch.Tensor, cosine: torch.Tensor,
+             base: torch.Tensor, a: torch.Tensor, b: float, span: float
+             ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """F(u) = a + b u - c e'(d - c (g(u) - base)), k = c^2 e'' and sigma(u) (.., M), g(u) = span sigma(u)
+    (:func:`optimal_growth`)."""
+    sigma = torch.sigmoid(u)
+    s = d - cosine * (span * sigma - base)  # the end's distance after the growth
+    return a + b * u - cosine * law.slope(s, tethered), cosine**2 * law.curvature(s, tethered), sigma
+
+
+def _newton_target(u: torch.Tensor, sigma: torch.Tensor, f: torch.Tensor, stiffness: torch.Tensor, b: float,
+                   span: float) -> torch.Tensor:
+    """The next iterate of Newton's method for F(u) = 0, taken in u or in g (:func:`optimal_growth`).
+
+    In u, dF/du = b + k span sigma (1 - sigma): where the contact's share k span sigma (1 - sigma)
+    is the larger, F is a smoothed step in u, whose tangent overshoots by tens, and is close to
+    linear in g, dF/dg = b span / (g (span - g)) + k; there the step is taken in g, g -> g - delta,
+    and mapped back exactly: u -> u + ln(1 - delta / g) - ln(1 + delta / (span - g)).
+    """
+    rest = torch.sigmoid(-u)  # 1 - sigma, precise as sigma -> 1
+    contact = stiffness * span * sigma * rest
+    in_u = u - f / (b + contact)
+    g, room = span * sigma, span * rest  # g and span - g
+    delta = f / (b * span / (g * room) + stiffness)
+    in_g = u + torch.log1p(-delta / g) - torch.log1p(delta / room)  # NaN where g - delta leaves (0, span)
+    return torch.where((contact > b) & torch.isfinite(in_g), in_g, in_u)
+
+
+def _pieces(law: ContactLaw, d: torch.Tensor, tethered: torch.Tensor, cosine: torch.Tensor, base: torch.Tensor,
+            a: torch.Tensor, b: float, span: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Brackets lo, hi (2, M) in u of F's root below (row 0) and above (row 1) the tether's cap.
+
+    F rises on each piece; the cap, where the end's distance d - c (g - base) reaches F_max / k,
+    is a downward jump of F by |c| F_max.  Without the cap inside the step's range both rows are
+    [U_LOW, U_HIGH].  A piece whose F is >= 0 at its lower end or <= 0 at its upper end has its
+    minimum there: its bracket collapses onto that end.
+    """
+    f_low, f_high = _balance(law, torch.stack([torch.full_like(d, U_LOW), torch.full_like(d, U_HIGH)]),
+                             d, tethered, cosine, base, a, b, span)[0]  # (2, M): F at U_LOW, U_HIGH
+    g_cap = base + (d - law.cap_distance(d, tethered)) / cosine  # inf or NaN where no cap can be reached
+    inside = torch.isfinite(g_cap) & (g_cap > 0) & (g_cap < span)
+    u_cap = torch.where(inside, torch.logit(torch.where(inside, g_cap, 0.5 * span) / span), 0.0)
+    # e' just below and above the cap in g: 0 beyond the cap, F_max within it (beyond it for c > 0 at smaller g)
+    under = a + b * u_cap - cosine * torch.where(cosine > 0, 0.0, law.f_max).to(d)
+    over = a + b * u_cap - cosine * torch.where(cosine > 0, law.f_max, 0.0).to(d)
+    low, high = torch.full_like(d, U_LOW), torch.full_like(d, U_HIGH)
+    lo = torch.stack([low, torch.where(inside, u_cap, low)])
+    hi = torch.stack([torch.where(inside, u_cap, high), high])
+    f_lo = torch.stack([f_low, torch.where(inside, over, f_low)])
+    f_hi = torch.stack([torch.where(inside, under, f_high), f_high])
+    at_lo = f_lo >= 0
+    at_hi = ~at_lo & (f_hi <= 0)
+    return torch.where(at_hi, hi, lo), torch.where(at_lo, lo, hi)
+
+
 @torch.no_grad()
 def optimal_growth(law: ContactLaw, d: torch.Tensor, tethered: torch.Tensor, cosine: torch.Tensor, dt: float,
                    config: ActinConfig, base: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """The increment x* (M,) that minimizes e(d - c x) + Psi(base + x), by bisection, and s = dx*/dd (M,).
+    """The increment x* (M,) that minimizes phi(x) = e(d - c x) + Psi(base + x), and s = dx*/dd (M,).
 
     ``base`` (M,) is the growth already taken (default 0), so that base + x lies in (0, dt v_max).
-    phi'(x) = Psi'(base + x) - c e'(d - c x) runs from -inf to +inf and rises with x where e is
-    convex (push, the tether below its cap), so the bracket keeps a root.
+    The unknown is the logit of the total growth g = base + x, u = ln(v / (v_max - v)), v = g / dt,
+    in which the dissipation's slope is linear (:func:`dissipation_slope`):
+
+        F(u) = phi'(x) = -c F_stall / 2 + b u - c e'(d - c (g(u) - base)),
+        b = kT / (gamma l),   g(u) = span sigma(u),   span = dt v_max.
+
+    F rises with u wherever e is convex (push, the tether below its cap), since
+    dF/du = b + c^2 e'' dg/du >= b.  The tether's cap is a downward jump of F (e' falls from
+    F_max to 0), with a minimum of phi on either side of it: both are solved for
+    (:func:`_pieces`) and the lower taken.  On each piece, in a bracket [lo, hi] that every
+    iterate narrows by F's sign, Newton's method runs from the free growth (F = 0 without
+    contact, u = c F_stall / (2 b)), in u or in g (:func:`_newton_target`); a step that leaves the
+    bracket bisects it.  The brackets start at [U_LOW, U_HIGH], where g is span e^-700 (stalled)
+    and span to double precision (the whole step's growth); a root beyond them is clamped there.
+    It took 11-14 iterations on 20 000 random ends, and tests/test_growth.py holds it to 20, where
+    a bisection in g took 60 and left a stalled end's g at span 2^-60 instead of its e^-240.
     """
     base = torch.zeros_like(d) if base is None else base
-    # bisected in the total growth g = base + x in (0, dt v_max), which stays positive however small
-    # (a stalled end's), rather than in x, where base + x would round to 0 or below
-    high = torch.full_like(d, dt * config.monomer_length * config.k_p_max)
-    low = torch.zeros_like(d)
-    for _ in range(BISECTIONS):
-        mid = 0.5 * (low + high)
-        above = dissipation_slope(mid, cosine, dt, config) - cosine * law.slope(d - cosine * (mid - base), tethered) >= 0
-        high = torch.where(above, mid, high)
-        low = torch.where(above, low, mid)
-    g = 0.5 * (low + high)
+    l, v_max = config.monomer_length, config.monomer_length * config.k_p_max
+    span, b = dt * v_max, config.kT / (config.gamma * l)
+    a = -cosine * (0.5 * config.f_stall)
+    lo, hi = _pieces(law, d, tethered, cosine, base, a, b, span)  # (2, M)
+    free = (-a / b).expand_as(lo)
+    u = torch.where(lo == hi, lo, torch.where((free > lo) & (free < hi), free, 0.5 * (lo + hi)))
+    for _ in range(NEWTON_ITERATIONS):
+        f, stiffness, sigma = _balance(law, u, d, tethered, cosine, base, a, b, span)
+        lo, hi = torch.where(f < 0, u, lo), torch.where(f < 0, hi, u)
+        new = torch.where(lo == hi, lo, _newton_target(u, sigma, f, stiffness, b, span))  # a collapsed bracket stays
+        done = (new - u).abs() <= NEWTON_TOL * (1.0 + u.abs())  # a last step may round onto lo or hi: taken
+        u = torch.where(done | ((new > lo) & (new < hi)), new, 0.5 * (lo + hi))
+        if bool(done.all()):
+            break
+    g = span * torch.sigmoid(u)  # (2, M)
+    value = law.energy(d - cosine * (g - base), tethered) + dissipation(g, cosine, dt, config)
+    g = torch.where(value[1] < value[0], g[1], g[0])
     x = g - base
     e2 = law.curvature(d - cosine * x, tethered)
     slope = cosine * e2 / (dissipation_curvature(g, dt, config) + cosine**2 * e2)

@@ -166,15 +166,14 @@ def _pieces(law: ContactLaw, d: torch.Tensor, tethered: torch.Tensor, cosine: to
     [U_LOW, U_HIGH].  A piece whose F is >= 0 at its lower end or <= 0 at its upper end has its
     minimum there: its bracket collapses onto that end.
     """
-    f_low, f_high = _balance(law, torch.stack([torch.full_like(d, U_LOW), torch.full_like(d, U_HIGH)]),
-                             d, tethered, cosine, base, a, b, span)[0]  # (2, M): F at U_LOW, U_HIGH
+    low, high = torch.full_like(d, U_LOW), torch.full_like(d, U_HIGH)
+    f_low, f_high = _balance(law, torch.stack([low, high]), d, tethered, cosine, base, a, b, span)[0]  # F there
     g_cap = base + (d - law.cap_distance(d, tethered)) / cosine  # inf or NaN where no cap can be reached
     inside = torch.isfinite(g_cap) & (g_cap > 0) & (g_cap < span)
     u_cap = torch.where(inside, torch.logit(torch.where(inside, g_cap, 0.5 * span) / span), 0.0)
     # e' just below and above the cap in g: 0 beyond the cap, F_max within it (beyond it for c > 0 at smaller g)
     under = a + b * u_cap - cosine * torch.where(cosine > 0, 0.0, law.f_max).to(d)
     over = a + b * u_cap - cosine * torch.where(cosine > 0, law.f_max, 0.0).to(d)
-    low, high = torch.full_like(d, U_LOW), torch.full_like(d, U_HIGH)
     lo = torch.stack([low, torch.where(inside, u_cap, low)])
     hi = torch.stack([torch.where(inside, u_cap, high), high])
     f_lo = torch.stack([f_low, torch.where(inside, over, f_low)])
@@ -220,7 +219,7 @@ def optimal_growth(law: ContactLaw, d: torch.Tensor, tethered: torch.Tensor, cos
         new = torch.where(lo == hi, lo, _newton_target(u, sigma, f, stiffness, b, span))  # a collapsed bracket stays
         done = (new - u).abs() <= NEWTON_TOL * (1.0 + u.abs())  # a last step may round onto lo or hi: taken
         u = torch.where(done | ((new > lo) & (new < hi)), new, 0.5 * (lo + hi))
-        if bool(done.all()):
+        if bool(done.all()):  # one host sync an iteration, for about 7 iterations instead of a fixed 60
             break
     g = span * torch.sigmoid(u)  # (2, M)
     value = law.energy(d - cosine * (g - base), tethered) + dissipation(g, cosine, dt, config)

@@ -59,7 +59,15 @@ def direction_of(value: torch.Tensor) -> torch.Tensor:
 
 def check_against_differences(eq, fd_eq, values, grads, loss_weights, start):
     """Every parameter's directional derivative: implicit against central differences; the errors."""
+    # every difference's solve starts from the same frozen contacts, those at ``start``: a solve's first freeze
+    # projects from the contacts the last solve left, and its fixed-point test reads their move, so each
+    # difference would otherwise depend on the order of the solves before it (and F_max's, which no term reads,
+    # would not vanish)
+    problem = fd_eq.problem
+    frozen = problem.contact, problem.loaded
+
     def loss(v):
+        problem.contact, problem._loaded = frozen
         with torch.no_grad():
             return float((loss_weights * fd_eq(v, start)).sum())
 
@@ -185,14 +193,39 @@ def tube():
     return run, eq, settings, values, grads, c, x.detach().clone()
 
 
-def assert_tube_errors(errors: dict) -> None:
+def assert_tube_errors(errors: dict, skip: tuple = ()) -> None:
     """Each parameter's implicit gradient within TOL of its differences; F_max read by no engaged anchor."""
     for name, (implicit, fd) in errors.items():
-        if name == "tether.f_max":  # every anchor engaged below its cap: the equilibrium does not read F_max
-            assert implicit == 0.0 and abs(fd) < 1e-9
+        if name in skip:
+            continue
+        if name == "tether.f_max":  # every anchor engaged below its cap: no term reads F_max, so the solves at
+            assert implicit == 0.0 and fd == 0.0  # F_max +- h, from the same start, are the same bit for bit
             continue
         assert abs(fd) > 1e-8, name
         assert relative_error(implicit, fd) <= TOL, (name, implicit, fd)
+
+
+# push.mu_push's derivative is the smallest (1.8e-6 of a loss of -692: the obstacle sinks 1e-3 nm into the stiff
+# penalty), and full solves resolve it to about 2e-5 only: in the held chart, with the forward at 5e-9 or 1e-11
+# and the projection's halving test as it was or aware of f's rounding, their differences were 1.2e-6, 2.1e-5,
+# 1.9e-5 and 1.1e-6 off an implicit derivative the same to 6e-8 in all four, and the local roots' differences
+# 3e-7 to 9e-7 (docs/implicit.md).  The local roots check it.
+FULL_SOLVES_UNRESOLVED = ("push.mu_push",)
+
+
+def assert_local_root_differences(eq, values, grads, c, x_star, tol: float = 1e-10) -> None:
+    """dX*/dtheta itself, for every parameter F_max aside: central differences of Newton's method on the exact
+    residual from X* (implicit.local_root), which converges to the root at round-off wherever a full solve would
+    stop along the soft modes; ``tol`` its residual (pN)."""
+    for i, name in enumerate(eq.names):
+        if name == "tether.f_max":  # not read (assert_tube_errors)
+            continue
+        d = [torch.zeros_like(v) for v in values]
+        d[i] = direction_of(values[i])
+        h = STEP * (float(values[i].abs()) if values[i].dim() == 0 else 1.0)
+        fd = directional_difference(lambda v: float((c * local_root(eq, v, x_star, tol=tol)).sum()), values, d, h)
+        implicit = float((grads[i] * d[i]).sum())
+        assert abs(fd) > 1e-8 and relative_error(implicit, fd) <= TOL, (name, implicit, fd)
 
 
 def test_the_tube_gradient_matches_finite_differences_in_the_held_chart(tube):
@@ -202,7 +235,12 @@ def test_the_tube_gradient_matches_finite_differences_in_the_held_chart(tube):
     # Newton Hessian at round-off moved one such stop); at 1e-11 the differences agree with the implicit 1e-9
     held = Equilibrium(run.problem, tight(run, grad_tol=1e-11), eq.names, hold_chart=True)
     errors = check_against_differences(eq, held, values, grads, c, x_star)
-    assert_tube_errors(errors)
+    assert_tube_errors(errors, skip=FULL_SOLVES_UNRESOLVED)
+
+
+def test_the_tube_gradient_matches_differences_of_the_residual_s_local_roots(tube):
+    run, eq, settings, values, grads, c, x_star = tube
+    assert_local_root_differences(eq, values, grads, c, x_star)
 
 
 TUBE_NAMES = ["bending.mu_bend", "tension.sigma", "tether.mu_tether", "tether.f_max", "push.mu_push", "obstacles.points"]
@@ -243,13 +281,14 @@ def test_the_tube_gradient_in_control_points_matches_finite_differences_of_ordin
     assert float(run.problem.obstacle_forces()["push"][0]) > 1.0
     # the differences' solves to 1e-11 from the equilibrium at 1e-11, as in the held chart: at 5e-9 a solve may
     # stop anywhere within its tolerance along the soft modes, and so may the forward's X* (the banded
-    # factorization's round-off moved push.mu_push's difference by 1e-5 of it; from the tight start the
-    # differences agree with the implicit gradient to 1e-6)
+    # factorization's round-off moved push.mu_push's difference by 1e-5 of it, and the contacts' start by 5e-6:
+    # the local roots check that one)
     tighter = Equilibrium(run.problem, tight(run, grad_tol=1e-11), eq.names)
     with torch.no_grad():
         start = tighter(values, x_star)
     errors = check_against_differences(eq, tighter, values, grads, c, start)
-    assert_tube_errors(errors)
+    assert_tube_errors(errors, skip=FULL_SOLVES_UNRESOLVED)  # push.mu_push: 2.8e-7 to 5e-6 by the contacts' start
+    assert_local_root_differences(eq, values, grads, c, x_star, tol=1e-9)  # free control points: R's floor 1.6e-10
 
 
 def test_the_control_point_equilibrium_does_not_depend_on_the_path(tube_xyz):

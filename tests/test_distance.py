@@ -5,6 +5,7 @@ import pytest
 import torch
 
 import torchmembrane as tm
+from torchmembrane import distance as distance_module
 from torchmembrane.distance import nearest_grid_point, project, reference_signed_distance, search_grid
 from torchmembrane.testing import gradcheck_energy, perturbed_membrane
 
@@ -210,12 +211,10 @@ def test_bad_distance_input_names_the_argument():
         mem.signed_distance(good, geometry=good)
 
 
-def test_ends_that_stall_on_rounding_leave_the_projection_without_holding_the_others():
+def _far_out_projection(counting: list):
     """Obstacles 0.03 nm off a surface at y ~ 5000 nm (where a lamellipodium has moved): f = |r - F|^2 / 2 is
-    about 5e-4 nm^2, its rounding exceeds what the halvings accept, and a few points cannot shrink their last
-    (1e-8-cell) step.  They leave the iteration; the others converge as before, and every point ends at its
-    closest point.  Before, one such point made every point take all 12 steps with 8 halvings each (90
-    evaluations of the basis here)."""
+    about 5e-4 nm^2, and its rounding (|e| eps |F|) exceeds what the halvings accept.  Returns the closest
+    points' parameters and the projection's; ``counting`` gets the number of points of each evaluation."""
     mem = perturbed_membrane(7, 9, x_max=500.0, L2=800.0, amplitude=20.0, seed=1)
     with torch.no_grad():
         mem.control_points[..., 1] += 5000.0
@@ -225,10 +224,28 @@ def test_ends_that_stall_on_rounding_leave_the_projection_without_holding_the_ot
         geo = mem.evaluate(s0)
         points = geo.points + 0.03 * geo.normals
     start = s0 + torch.randn(200, 2, generator=g, dtype=torch.float64) * 3.0
-    calls = []
     at = mem.basis.at
-    mem.basis.at = lambda s: calls.append(len(s)) or at(s)  # count the evaluations, each of the points still going
-    s = project(mem, points, start)
+    mem.basis.at = lambda s: counting.append(len(s)) or at(s)  # count the evaluations, each of the points still going
+    return s0, project(mem, points, start)
+
+
+def test_a_trial_within_the_rounding_of_f_is_accepted_and_nothing_halves():
+    """The points' last Newton steps (1e-8 cells and less) lower f by less than it rounds: accepted within
+    distance.ROUNDING_ULPS of |e| |F|, every point converges in a few steps, with no halvings.  With f's
+    relative 1e-12 alone they halved seven times each and left as stalled."""
+    calls = []
+    s0, s = _far_out_projection(calls)
+    assert float((s - s0).abs().max()) < 1e-6  # every point at its closest point
+    assert len(calls) <= 8 and set(calls) == {200}, calls  # a handful of steps of all the points, no halvings
+
+
+def test_ends_that_stall_on_rounding_leave_the_projection_without_holding_the_others(monkeypatch):
+    """Blind to f's rounding, a few points cannot shrink their last step below it: they leave the iteration, the
+    others converge as before, and every point ends at its closest point.  Before the stall exit, one such point
+    made every point take all 12 steps with 8 halvings each (90 evaluations of the basis here)."""
+    monkeypatch.setattr(distance_module, "ROUNDING_ULPS", 0.0)
+    calls = []
+    s0, s = _far_out_projection(calls)
     assert float((s - s0).abs().max()) < 1e-6  # every point at its closest point
     assert len(calls) < 60, len(calls)
     assert min(calls) < 200  # the later evaluations are of the points still iterating only

@@ -244,6 +244,10 @@ def _clamped(s: torch.Tensor, l2: float) -> torch.Tensor:
 # the projection stops when every Newton step is below this many cells: the closest points it returns are known
 # to about this much of a cell (the last step, not taken), whatever the solve's tolerance asks of them
 PROJECTION_TOL = 1e-10
+# how many ulps of |e| |F| the rounding of f = |e|^2 / 2 may reach (project's halving test): each coordinate of
+# r(s) is a sum of terms of about |F|'s size, so e = r - F carries a few ulps of |F|; 2 sufficed in
+# tests/test_distance.py's far-out case, 16 leaves room for longer sums
+ROUNDING_ULPS = 16.0
 
 
 def project(membrane, obstacles: torch.Tensor, start: torch.Tensor, steps: int = 12,
@@ -252,7 +256,9 @@ def project(membrane, obstacles: torch.Tensor, start: torch.Tensor, steps: int =
 
     Minimises f(s) = |r(s) - F|^2 / 2 from ``start`` (M, 2): Newton steps where the
     Hessian is positive definite, Gauss-Newton steps elsewhere, each limited to one
-    cell and halved until f does not grow.  s2 is kept in [0, L2] (on an edge with the
+    cell and halved until f does not grow by more than it rounds (``ROUNDING_ULPS``
+    ulps of |e| |F|, e = r - F: far from the origin a converged point's last step
+    lowers f by less).  s2 is kept in [0, L2] (on an edge with the
     step pointing out, a one-dimensional step in s1); s1 is free (the membrane is
     periodic).  ``obstacles`` (M, 3) must be the images nearest to ``start``.
 
@@ -269,9 +275,11 @@ def project(membrane, obstacles: torch.Tensor, start: torch.Tensor, steps: int =
         y = membrane.periodic_part()
         s = start.detach().clone()
         slack = (1e-13 * step_max) ** 2
+        eps = torch.finfo(s.dtype).eps
         active = torch.arange(s.shape[0], device=s.device)
         sa, fa = s, obstacles
         e, (r1, r2, r11, r12, r22), f = _objective(membrane, y, sa, fa)
+        scale = torch.linalg.vector_norm(fa, dim=-1)  # |F| (A,): the size of the terms r - F is summed from
         for _ in range(steps):
             g1, g2 = dot(r1, e), dot(r2, e)
             a11, a12, a22 = dot(r1, r1), dot(r1, r2), dot(r2, r2)
@@ -291,7 +299,11 @@ def project(membrane, obstacles: torch.Tensor, start: torch.Tensor, steps: int =
             t = torch.ones_like(f)
             trial = _clamped(sa + ds, grid.L2)
             trial_e, (*trial_d,), trial_f = _objective(membrane, y, trial, fa)
-            ok = trial_f <= f * (1 + 1e-12) + slack  # rounding must not stall converged points
+            # f = |e|^2 / 2 rounds by about |e| eps |F| (e = r - F, each of r's coordinates summed from terms of |F|'s
+            # size): at a lamellipodium's front (|F| ~ 1e4 nm) more than f's relative 1e-12, which made points halve
+            # seven times for nothing
+            rounding = ROUNDING_ULPS * eps * torch.sqrt(2.0 * f) * scale
+            ok = trial_f <= f * (1 + 1e-12) + slack + rounding
             for _ in range(7):  # halve the step of every point whose f grew: those alone are evaluated again
                 if bool(ok.all()):
                     break
@@ -303,10 +315,10 @@ def project(membrane, obstacles: torch.Tensor, start: torch.Tensor, steps: int =
                 trial_e[redo], trial_f[redo] = redo_e, redo_f
                 for kept, new in zip(trial_d, redo_d):
                     kept[redo] = new
-                ok[redo] = redo_f <= f[redo] * (1 + 1e-12) + slack
+                ok[redo] = redo_f <= f[redo] * (1 + 1e-12) + slack + rounding[redo]
             s[active] = torch.where(ok[:, None], trial, sa)
             if not bool(ok.all()):  # the stalled points keep their s
-                active, trial, fa = active[ok], trial[ok], fa[ok]
+                active, trial, fa, scale = active[ok], trial[ok], fa[ok], scale[ok]
                 trial_e, trial_f = trial_e[ok], trial_f[ok]
                 trial_d = [d[ok] for d in trial_d]
             sa, e, (r1, r2, r11, r12, r22), f = trial, trial_e, trial_d, trial_f

@@ -17,6 +17,7 @@ import torchmembrane as tm
 from torchmembrane.filaments import CAPPED as CAPPED_STATUS
 from torchmembrane.filaments import TETHERED, UNTETHERED, mean_azimuth
 from torchmembrane.filaments.measure import edge_curvature, front_position, orientation_histogram, thickness
+from torchmembrane.optim.hessian import block_hessians
 from torchmembrane.simulation.coordinates import TranslatingNormalCoordinates
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -258,6 +259,20 @@ def relaxed_problem():
     tm.Simulation(run, t_end=0.2).step()
     run.problem.freeze()
     return run.problem
+
+
+def test_the_contact_blocks_with_the_coupled_growth_equal_the_autograd_ones(relaxed_problem):
+    """The closed-form contact blocks (optim.distance_blocks) take each end's growth-coupled term as a function
+    of its own distance: against autograd through the geometry, at every barbed end of the relaxed piece."""
+    problem = relaxed_problem
+    assert "growth" in [e.name for e in problem.effects]
+    mem, cb = problem.membrane, problem.contact.basis
+    with torch.no_grad():
+        derivs = mem.basis.evaluate(mem.periodic_part(), cb)
+    auto = block_hessians(problem.contact_energy, derivs)
+    closed = problem.contact_blocks(derivs)
+    assert cb.phi.shape[1] > 10 and float(auto.abs().max()) > 1e-2
+    assert torch.allclose(closed, auto, rtol=0, atol=1e-12 * float(auto.abs().max()))
 
 
 def test_the_translation_unknown_has_the_right_gradient_and_newton_inverse(relaxed_problem):

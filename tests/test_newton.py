@@ -4,6 +4,7 @@ solve that lands where the L-BFGS solve does."""
 from __future__ import annotations
 
 import copy
+import dataclasses
 import tomllib
 from pathlib import Path
 
@@ -110,6 +111,31 @@ def test_the_assembled_hessian_is_the_autograd_hessian_of_every_exact_term(stepp
     reference = autograd_hessian(problem, coords, drop=("rear",))
     assert rear and float(reference.abs().max()) > 1.0
     assert torch.allclose(mine, reference, rtol=0, atol=1e-10 * float(reference.abs().max()))
+
+
+def test_closed_form_contact_blocks_equal_the_autograd_ones(stepped):
+    """The contact terms' blocks (push, tether) in closed form against 18 autograd Hessian-vector products
+    through the geometry, at the stepped state and with the obstacles moved so that every branch is taken:
+    pushing (d < 0), a stretched tether (0 < d < d_c), one past its cap (d > d_c) and a slack one."""
+    problem, _ = stepped
+    cb = problem.contact.basis
+    mem = problem.membrane
+    with torch.no_grad():
+        derivs = mem.basis.evaluate(mem.periodic_part(), cb)
+        geo = mem.geometry_at(derivs, cb)
+    contact = problem.contact
+    try:
+        for offsets in (None, torch.tensor([3.0, -1.5, 40.0, 0.7, -0.2])):
+            if offsets is not None:
+                m = contact.images.shape[0]
+                moved = geo.points - offsets[:m, None].to(geo.points) * geo.normals + 0.3  # 0.3 nm off the normal
+                problem.contact = dataclasses.replace(contact, images=moved)
+            auto = block_hessians(problem.contact_energy, derivs)
+            closed = problem.contact_blocks(derivs)
+            assert float(auto.abs().max()) > 1e-2
+            assert torch.allclose(closed, auto, rtol=0, atol=1e-12 * float(auto.abs().max()))
+    finally:
+        problem.contact = contact
 
 
 def test_the_rear_share_holds_only_the_length_weights(stepped):

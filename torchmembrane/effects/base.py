@@ -93,7 +93,8 @@ class Effect:
     #: so the problem includes them in the per-point Hessian blocks of the preconditioner
     local: ClassVar[bool] = False
     #: its terms are sums over the obstacles of densities of the distances d = (r(s*) - F) . n(s*) at the
-    #: frozen contact points, so the problem includes them in the contact points' exact Hessian blocks
+    #: frozen contact points, each obstacle's a function of its own d_i alone, so the problem includes them in
+    #: the contact points' exact Hessian blocks (closed form in d, optim.distance_blocks)
     contact_local: ClassVar[bool] = False
     #: False for a part of the format that parses but builds nothing yet (a scene using it is refused)
     implemented: ClassVar[bool] = True

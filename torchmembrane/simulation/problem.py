@@ -37,7 +37,9 @@ from ..geometry.surface import Geometry, geometry_from_derivatives
 from ..membrane import Membrane
 from ..obstacles import Obstacles
 from ..optim.closure import DeferredClosure
-from ..optim.closed_form import invariant_blocks, invariant_derivatives, invariants, surface_hessian
+from ..optim.closed_form import (invariant_blocks, invariant_derivatives, invariants, scalar_derivatives,
+                                  surface_hessian)
+from ..optim.distance_blocks import distance_blocks
 from ..optim.hessian import (assemble, block_hessians, element_index, element_points, mode_coupling, point_hessian,
                              reduce_matrix)
 from ..optim.preconditioner import HessianApproximation, local_hessian
@@ -306,6 +308,21 @@ class QuasistaticProblem(nn.Module):
         geo = self.membrane.geometry_at(derivs, self.contact.basis)
         return self._contact_terms(geo, _distance.normal_plane_distance(geo.points, geo.normals, self.contact.images))
 
+    def contact_blocks(self, derivs: torch.Tensor) -> torch.Tensor:
+        """(M, 18, 18) Hessians in D (6, M, 3) of the contact-local terms at the frozen contact points.
+
+        Each obstacle's term is a function phi_i of its own distance d_i (Effect.contact_local), so the
+        blocks are phi_i'' grad d grad d^T + phi_i' grad^2 d in closed form (optim.distance_blocks), phi_i'
+        and phi_i'' by autograd in the M distances alone: the same as :meth:`contact_energy`'s autograd
+        blocks (optim.hessian.block_hessians) to round-off, without 18 Hessian-vector products through the
+        geometry.
+        """
+        with torch.no_grad():
+            geo = self.membrane.geometry_at(derivs[:3], self.contact.basis)  # r, r_1, r_2: the terms read d alone
+            d = _distance.normal_plane_distance(geo.points, geo.normals, self.contact.images)
+        first, second = scalar_derivatives(lambda x: self._contact_terms(geo, x), d)
+        return distance_blocks(geo.points, geo.r1, geo.r2, geo.normals, self.contact.images, first, second)
+
     def _contact_terms(self, geometry: Geometry, distances: torch.Tensor) -> torch.Tensor:
         """The contact-local terms' sum at the frozen contacts, with these distances (M,)."""
         inputs = EnergyInputs(geometry=geometry, distances=distances, tethered=self.obstacles.tethered,
@@ -392,7 +409,7 @@ class QuasistaticProblem(nn.Module):
             cb = self.contact.basis
             with torch.no_grad():
                 derivs = basis.evaluate(mem.periodic_part(), cb)
-            blocks = block_hessians(self.contact_energy, derivs)
+            blocks = self.contact_blocks(derivs)
             reduced.append(point_hessian(blocks, cb.phi, cb.index, directions))
             if modes is not None:
                 couplings.append(mode_coupling(blocks, cb.phi, cb.index, directions, modes))

@@ -16,7 +16,8 @@ and c is bilinear in (a, b): dc/da = -[b]_x, dc/db = [a]_x, d^2 c_k / da_i db_j 
 
 with [v]_x the matrix of v x .  A density phi(d) has the Hessian phi'' grad d grad d^T + phi' grad^2 d.
 The blocks are in D = (r, r_1, r_2, r_11, r_12, r_22), rows and columns ordered (slot, xyz); the
-second derivatives' rows are zero.  Checked against autograd in tests/test_hessian.py.
+second derivatives' rows are zero.  Checked against autograd in tests/test_newton.py and
+tests/test_lamellipodium.py.
 """
 from __future__ import annotations
 

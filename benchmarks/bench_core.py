@@ -45,8 +45,10 @@ def main(argv=None):
     import torch
 
     import torchmembrane as tm
+    from torchmembrane.runtime import keep_freed_memory
 
     torch.set_num_threads(args.threads)
+    keep_freed_memory()  # as the entry points ship (torchmembrane.runtime); TORCHMEMBRANE_MALLOC=system: glibc's
     sheet = tm.surfaces.SinusoidalSheet()
     fitted = tm.Membrane.fit(sheet.fn, args.n, args.n, sheet.L1, sheet.L2, q=args.q)
     sparse_mem = tm.Membrane(args.n, args.n, sheet.L1, sheet.L2, q=args.q, control_points=fitted.control_points, backend="sparse")

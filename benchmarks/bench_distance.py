@@ -49,8 +49,10 @@ def main(argv=None):
 
     import torchmembrane as tm
     from torchmembrane.energies import Bending, EnergyInputs, Push, Tether
+    from torchmembrane.runtime import keep_freed_memory
 
     torch.set_num_threads(args.threads)
+    keep_freed_memory()  # as the entry points ship (torchmembrane.runtime); TORCHMEMBRANE_MALLOC=system: glibc's
     sheet = tm.surfaces.SinusoidalSheet()
     mem = tm.Membrane.fit(sheet.fn, args.n, args.n, sheet.L1, sheet.L2, q=args.q)
     bending, push, tether = Bending(82.0), Push(1.0), Tether(1.0, 10.0)

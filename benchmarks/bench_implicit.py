@@ -43,11 +43,13 @@ def main(argv=None) -> None:
     from torchmembrane.implicit import Equilibrium
     from torchmembrane.implicit.parameters import Binding
     from torchmembrane.implicit.residual import frozen_state_gradient
+    from torchmembrane.runtime import keep_freed_memory
     from torchmembrane.simulation.coordinates import ControlPointCoordinates
     from torchmembrane.simulation.solver import force_scale
     from torchmembrane.testing import pushed_minimal_data
 
     torch.set_num_threads(args.threads)
+    keep_freed_memory()  # as the entry points ship (torchmembrane.runtime); TORCHMEMBRANE_MALLOC=system: glibc's
     sizes = [7] if args.quick else args.sizes
     names = ["bending.mu_bend", "volume.mu_vol", "pull.mu_pull", "push.mu_push", "area.mu_area", "obstacles.points"]
 

@@ -86,7 +86,10 @@ def main(argv=None) -> None:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--quick", action="store_true")
     args = parser.parse_args(argv)
+    from torchmembrane.runtime import keep_freed_memory
+
     torch.set_num_threads(args.threads)
+    keep_freed_memory()  # as the entry points ship (torchmembrane.runtime); TORCHMEMBRANE_MALLOC=system: glibc's
     counts, steps = ([20, 50], 1) if args.quick else (args.counts, args.steps)
     rows = [measure(n, steps, args.quick) for n in counts]
     print(f"Lamellipodium scene ({'7 x 13' if args.quick else '13 x 25'}), after its relaxation, {steps} steps of "

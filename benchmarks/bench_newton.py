@@ -46,6 +46,7 @@ def main(argv=None) -> None:
     import torch
 
     from torchmembrane.optim import preconditioner
+    from torchmembrane.runtime import keep_freed_memory
     from torchmembrane.simulation import problem as problem_module
     from torchmembrane.simulation import remesh
     from torchmembrane.simulation.build import build
@@ -53,6 +54,7 @@ def main(argv=None) -> None:
     from torchmembrane.simulation.scene import Scene, load_scene
 
     torch.set_num_threads(args.threads)
+    keep_freed_memory()  # as the entry points ship (torchmembrane.runtime); TORCHMEMBRANE_MALLOC=system: glibc's
     clock = defaultdict(float)
     calls = defaultdict(int)  # outermost calls of each part
     active = []  # the timed calls in progress: only the outermost one counts

@@ -39,11 +39,13 @@ def main(argv=None) -> None:
 
     import torch
 
+    from torchmembrane.runtime import keep_freed_memory
     from torchmembrane.simulation.build import build
     from torchmembrane.simulation.loop import simulate
     from torchmembrane.simulation.scene import Scene, load_scene
 
     torch.set_num_threads(args.threads)
+    keep_freed_memory()  # as the entry points ship (torchmembrane.runtime); TORCHMEMBRANE_MALLOC=system: glibc's
     from _scenes import SCENE, configured
 
     base = load_scene(SCENE).to_dict()

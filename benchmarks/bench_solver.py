@@ -109,6 +109,7 @@ def main(argv=None) -> int:
     if str(ROOT) not in sys.path:
         sys.path.insert(0, str(ROOT))
     from torchmembrane.optim import PreconditionedLBFGS
+    from torchmembrane.runtime import keep_freed_memory
     from torchmembrane.simulation.build import build
     from torchmembrane.simulation.coordinates import NormalCoordinates
     from torchmembrane.simulation.loop import Simulation
@@ -116,6 +117,7 @@ def main(argv=None) -> int:
     from torchmembrane.simulation.solver import NEWTON_SHIFT, _newton_step, force_scale
 
     torch.set_num_threads(args.threads)
+    keep_freed_memory()  # as the entry points ship (torchmembrane.runtime); TORCHMEMBRANE_MALLOC=system: glibc's
 
     scene = load_scene(args.scene)
     if args.n1 is not None or args.n2 is not None or args.q is not None:

@@ -59,7 +59,8 @@ BENCHMARKS: list[Benchmark] = [
         "scaling",
         "bench_scaling.py",
         "Energy + gradient (Bending + AreaGlobal) against resolution, paper rule q = 4: "
-        "the time per point should stay flat (linear growth).",
+        "the time per point should stay flat (linear growth); with freed memory kept (torchmembrane.runtime, "
+        "as the entry points run) beside glibc's malloc defaults, measured in a child process.",
         args=("--sizes", "17", "33", "65", "129", "--q", "4", "--repeat", "5"),
         quick_args=("--sizes", "9", "17", "33", "--q", "2", "--repeat", "1"),
     ),

@@ -41,6 +41,7 @@ from torchmembrane.filaments.measure import edge_curvature, front_position, orie
 from torchmembrane.io.checkpoint import write_json_atomic
 from torchmembrane.io.render import membrane_at, render
 from torchmembrane.io.trajectory import read_steps
+from torchmembrane.runtime import keep_freed_memory
 from torchmembrane.simulation.runner import RunFolderError, exit_code, run_scene
 from torchmembrane.simulation.scene import Scene, load_scene
 
@@ -293,6 +294,7 @@ def main(argv=None) -> dict:
         raise SceneError("filaments", "the lamellipodium needs [filaments] and [effects.leading_edge]")
     previous = torch.get_num_threads()
     torch.set_num_threads(args.threads)
+    keep_freed_memory()  # torchmembrane.runtime: every step reuses the last one's memory
     try:
         summary = simulate(scene, args.out, resume=args.resume, overwrite=args.overwrite,
                            progress=not args.no_progress, behind=args.behind)

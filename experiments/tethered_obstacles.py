@@ -34,6 +34,7 @@ from matplotlib.figure import Figure
 from torchmembrane.io.checkpoint import write_json_atomic
 from torchmembrane.io.figures import save_meshes, section
 from torchmembrane.io.render import membrane_at, read_records, render
+from torchmembrane.runtime import keep_freed_memory
 from torchmembrane.simulation import analysis
 from torchmembrane.config import SceneError
 from torchmembrane.simulation.runner import RunFolderError, exit_code, run_scene
@@ -183,6 +184,7 @@ def main(argv=None) -> dict:
     scene = scene_from_args(args)
     previous = torch.get_num_threads()  # restored: main() also runs inside the tests' process
     torch.set_num_threads(args.threads)
+    keep_freed_memory()  # torchmembrane.runtime: every step reuses the last one's memory
     try:
         return _run(args, scene)
     finally:

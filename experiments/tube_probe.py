@@ -40,6 +40,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from torchmembrane.runtime import keep_freed_memory
 from torchmembrane.simulation.build import build
 from torchmembrane.simulation.loop import simulate
 from torchmembrane.simulation.scene import Scene
@@ -176,6 +177,7 @@ def main(argv=None) -> list[dict]:
             parser.error(f"{flag} must be > 0, got {value}")
     if args.frame and (args.fidelity is not None or args.target is not None):
         parser.error("--fidelity and --target set the re-parametrizer, which --frame does not use")
+    keep_freed_memory()  # torchmembrane.runtime: every step reuses the last one's memory
     lines, _ = run_probe(args.n, args.speed, args.z_end, args.frame, args.target or "area",
                          1e3 if args.fidelity is None else args.fidelity, echo=lambda text: print(text, flush=True),
                          out=args.out)

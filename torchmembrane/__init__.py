@@ -11,6 +11,7 @@ The public API (everything else is private machinery):
     effects           Effect, register_effect, EFFECTS, BuildContext, HessianShare, Config
     processes         Process, Event, StepContext
     sweeps            run_sweep (torchmembrane.sweep: plan, index, figure), imported on first use
+    runtime           keep_freed_memory (glibc's malloc keeps freed memory: a long run faults fewer pages)
     gradients         torchmembrane.implicit: Equilibrium (a solve autograd differentiates by the implicit
                       function theorem), trajectory, EquilibriumError
 
@@ -31,6 +32,7 @@ from .io.trajectory import membrane_at, read_trajectory
 from .membrane import LineSamples, Membrane
 from .obstacles import Obstacles
 from .process import Event, Process, StepContext
+from .runtime import keep_freed_memory
 from .simulation.build import Run, build
 from .simulation.loop import Simulation, StepRecord, simulate
 from .simulation.problem import QuasistaticProblem
@@ -41,7 +43,8 @@ from .simulation.state import SimulationState
 __all__ = [
     "Basis", "BuildContext", "Config", "ControlGrid", "EFFECTS", "Effect", "Event", "Geometry", "HessianShare",
     "LineSamples", "Membrane", "Obstacles", "PointBasis", "Process", "QuasistaticProblem", "Run", "Scene",
-    "SceneError", "Simulation", "SimulationState", "StepContext", "StepRecord", "build", "energies", "load_scene",
+    "SceneError", "Simulation", "SimulationState", "StepContext", "StepRecord", "build", "energies",
+    "keep_freed_memory", "load_scene",
     "make_rule", "membrane_at", "read_records", "read_trajectory", "register_effect", "render", "run_scene",
     "run_sweep", "save_meshes", "simulate", "surfaces",
 ]

@@ -135,11 +135,13 @@ def _run(args) -> int:
     import torch
 
     from .io.render import render
+    from .runtime import keep_freed_memory
     from .simulation.runner import exit_code, run_scene
 
     scene = _load(args.scene)  # validated before anything is written
     device = _device(args.device)
     torch.set_num_threads(args.threads)
+    keep_freed_memory()  # a run allocates the same tensors every step (torchmembrane.runtime)
     summary = run_scene(scene, args.out, resume=args.resume, overwrite=args.overwrite, device=device,
                         progress=not args.no_progress)
     if summary.get("stopped"):

@@ -57,10 +57,12 @@ def run_task(task: RunTask) -> Outcome:
 
     from ..io.checkpoint import load_latest_checkpoint
     from ..io.render import render
+    from ..runtime import keep_freed_memory
     from ..simulation.runner import run_scene
     from ..simulation.scene import Scene
 
     torch.set_num_threads(1)
+    keep_freed_memory()  # the worker's process, for all its runs (torchmembrane.runtime)
     name, folder = task.run.name, task.out / task.run.name
     with run_lock(task.out, name):
         summary = finished_summary(folder, task.run)

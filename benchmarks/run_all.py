@@ -4,12 +4,18 @@
 
 Each benchmark is a script of this folder that prints a markdown table; it runs as its own
 subprocess (so its thread settings take effect before numpy and torch load) and its
-output is copied into the README under a heading, with the command line, the machine's
-core count and the date.  Ratios inside one table come from one run; absolute times of
-different tables (or different runs) are not comparable on a shared machine.
+output is copied into the README under a heading, with the command line, the date and
+the commit.  Ratios inside one table come from one run; absolute times of different
+tables (or different runs) are not comparable on a shared machine.
+
+Each benchmark's part of the README lies between the lines ``<!-- run_all: NAME -->`` and
+``<!-- /run_all: NAME -->``.  Where ``--out`` exists, a run replaces the parts of the
+benchmarks it ran and nothing else: the other tables, the header and the notes written
+between the parts stay as they are (a part the file lacks is added at its end).  Only a
+new file gets the header, with the machine.
 
 To add a benchmark, append a ``Benchmark`` to ``BENCHMARKS``.  ``--quick`` runs every
-benchmark at toy sizes (for the tests); its README is not one to keep.
+benchmark at toy sizes (for the tests) and needs an ``--out`` of its own.
 """
 from __future__ import annotations
 
@@ -169,28 +175,72 @@ def run_one(bench: Benchmark, threads: int, quick: bool, timeout: float) -> tupl
     return shown, "\n".join(lines), True, seconds
 
 
-def render(results, threads: int, quick: bool) -> str:
+def cpu_name() -> str:
+    """The processor's model name (/proc/cpuinfo on Linux; platform.processor() elsewhere), or "unknown CPU"."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown CPU"
+
+
+def begin_marker(name: str) -> str:
+    return f"<!-- run_all: {name} -->"
+
+
+def end_marker(name: str) -> str:
+    return f"<!-- /run_all: {name} -->"
+
+
+def part(bench: Benchmark, shown: str, text: str, seconds: float, stamp: str) -> str:
+    """The README's part of one benchmark, between its markers: heading, description, command, table."""
+    return "\n".join([begin_marker(bench.name), f"## {bench.name}", "", bench.description, "",
+                      f"`{shown}` ({seconds:.0f} s; {stamp})", "", text, end_marker(bench.name)])
+
+
+def header(threads: int, quick: bool) -> str:
+    """The top of a new README: what regenerates it and the machine it ran on."""
     import torch
 
     lines = [
         "# Benchmarks",
         "",
-        "Regenerate with `python benchmarks/run_all.py` (every table below, in one go).",
+        "Regenerate with `python benchmarks/run_all.py` (every table below, in one go), or one table with "
+        "`--only NAME`: each table is replaced in place, the notes between them kept.",
         "",
-        f"* date: {datetime.date.today()}",
-        f"* machine: {os.cpu_count()} cores ({platform.machine()}, {platform.processor() or 'unknown CPU'}), "
-        f"{platform.system()} {platform.release()}",
+        f"* first written: {datetime.date.today()}; each table gives its own date and commit",
+        f"* machine: {os.cpu_count()} cores ({platform.machine()}, {cpu_name()}), {platform.system()} {platform.release()}",
         f"* threads per benchmark: {threads}; Python {platform.python_version()}, torch {torch.__version__}",
-        f"* commit: {_git_commit()}",
         "* ratios within one table come from one run (interleaved where the script says so); "
         "absolute times of different tables are not comparable on a shared machine.",
         "",
     ]
     if quick:
         lines += ["**--quick run at toy sizes: not a measurement to keep.**", ""]
-    for bench, (shown, text, ok, seconds) in results:
-        lines += [f"## {bench.name}", "", bench.description, "", f"`{shown}` ({seconds:.0f} s)", "", text, ""]
     return "\n".join(lines)
+
+
+def splice(existing: str, parts: dict[str, str]) -> str:
+    """``existing`` with the part of each benchmark in ``parts`` (name -> text with its markers) replaced.
+
+    Text outside the replaced parts is kept as it is; a part ``existing`` lacks is appended.
+    Raises ValueError when a benchmark's markers are not one begin followed by one end.
+    """
+    out = existing
+    for name, text in parts.items():
+        begin, end = begin_marker(name), end_marker(name)
+        starts, ends = out.count(begin), out.count(end)
+        if starts == 0 and ends == 0:
+            out = out.rstrip("\n") + "\n\n" + text + "\n"
+            continue
+        i, j = out.find(begin), out.find(end)
+        if starts != 1 or ends != 1 or j < i:
+            raise ValueError(f"the README's markers of {name!r} are broken: want one {begin!r} before one {end!r}, "
+                             f"found {starts} and {ends}")
+        out = out[:i] + text + out[j + len(end):]
+    return out
 
 
 def main(argv=None) -> int:
@@ -203,16 +253,23 @@ def main(argv=None) -> int:
     parser.add_argument("--quick", action="store_true", help="toy sizes, to check that every benchmark runs")
     parser.add_argument("--timeout", type=float, default=1800.0, help="seconds per benchmark")
     args = parser.parse_args(argv)
+    if args.quick and args.out.resolve() == (HERE / "README.md").resolve():
+        parser.error("--quick measures toy sizes, not tables to keep: give --out FILE other than benchmarks/README.md")
     chosen = [b for b in BENCHMARKS if args.only is None or b.name in args.only]
     results = []
     for bench in chosen:
         results.append((bench, run_one(bench, args.threads, args.quick, args.timeout)))
         shown, _, ok, seconds = results[-1][1]
         print(f"{'ok' if ok else 'FAILED'}: {shown} ({seconds:.0f} s)", file=sys.stderr)
-    text = render(results, args.threads, args.quick)
+    stamp = f"{datetime.date.today()}, commit {_git_commit()}"
+    parts = {bench.name: part(bench, shown, text, seconds, stamp) for bench, (shown, text, _, seconds) in results}
+    existing = args.out.read_text() if args.out.exists() else header(args.threads, args.quick)
+    text = splice(existing, parts)
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(text)
-    print(text)
+    tmp = args.out.with_name(args.out.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, args.out)  # atomic: an interrupted run leaves the old README
+    print("\n\n".join(parts.values()))
     return 0 if all(ok for _, (_, _, ok, _) in results) else 1
 
 

@@ -11,8 +11,8 @@ tables (or different runs) are not comparable on a shared machine.
 Each benchmark's part of the README lies between the lines ``<!-- run_all: NAME -->`` and
 ``<!-- /run_all: NAME -->``.  Where ``--out`` exists, a run replaces the parts of the
 benchmarks it ran and nothing else: the other tables, the header and the notes written
-between the parts stay as they are (a part the file lacks is added at its end).  Only a
-new file gets the header, with the machine.
+between the parts stay as they are (a part the file lacks is added at its end), and so does
+the part of a benchmark that failed.  Only a new file gets the header, with the machine.
 
 To add a benchmark, append a ``Benchmark`` to ``BENCHMARKS``.  ``--quick`` runs every
 benchmark at toy sizes (for the tests) and needs an ``--out`` of its own.
@@ -264,7 +264,13 @@ def main(argv=None) -> int:
     stamp = f"{datetime.date.today()}, commit {_git_commit()}"
     parts = {bench.name: part(bench, shown, text, seconds, stamp) for bench, (shown, text, _, seconds) in results}
     existing = args.out.read_text() if args.out.exists() else header(args.threads, args.quick)
-    text = splice(existing, parts)
+    # a benchmark that failed keeps the table it had (its error is on stderr and in the exit code); where
+    # the README has none, the error goes in its place
+    kept = {name for name, (_, (_, _, ok, _)) in zip(parts, results)
+            if not ok and begin_marker(name) in existing}
+    for name in kept:
+        print(f"kept the README's earlier table of {name!r}: this run of it failed", file=sys.stderr)
+    text = splice(existing, {name: value for name, value in parts.items() if name not in kept})
     args.out.parent.mkdir(parents=True, exist_ok=True)
     tmp = args.out.with_name(args.out.name + ".tmp")
     tmp.write_text(text)

@@ -79,3 +79,17 @@ def test_a_quick_run_refuses_the_shipped_readme(load_script):
     with pytest.raises(SystemExit) as raised:
         run_all.main(["--quick", "--only", "core"])
     assert raised.value.code == 2
+
+
+def test_a_failed_benchmark_keeps_its_earlier_table_and_fails_the_run(tmp_path, load_script, monkeypatch, capsys):
+    run_all = load_script("benchmarks/run_all.py")
+    shipped = (run_all.HERE / "README.md").read_text()
+    out = tmp_path / "README.md"
+    out.write_text(shipped)
+    monkeypatch.setattr(run_all, "run_one", lambda bench, *a: ("python benchmarks/x.py", "failed (exit 1)", False, 1.0))
+    assert run_all.main(["--quick", "--only", "scene", "--out", str(out)]) == 1
+    assert out.read_text() == shipped
+    assert "kept the README's earlier table of 'scene'" in capsys.readouterr().err
+    fresh = tmp_path / "new.md"  # no earlier table: the error takes its place
+    assert run_all.main(["--quick", "--only", "scene", "--out", str(fresh)]) == 1
+    assert "failed (exit 1)" in fresh.read_text()

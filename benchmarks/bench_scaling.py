@@ -100,7 +100,9 @@ def _child(args) -> dict:
     command = [sys.executable, __file__, "--sizes", *map(str, args.sizes), "--q", str(args.q), "--repeat",
                str(args.repeat), "--threads", str(args.threads), "--malloc", "system", "--json"]
     env = {**os.environ, "TORCHMEMBRANE_MALLOC": "system"}
-    done = subprocess.run(command, env=env, capture_output=True, text=True, check=True)
+    done = subprocess.run(command, env=env, capture_output=True, text=True)
+    if done.returncode != 0:  # its traceback, not only CalledProcessError's exit status
+        sys.exit(f"the measurement with glibc's defaults failed (exit {done.returncode}):\n{done.stderr}")
     data = json.loads(done.stdout)
     return {k: ({kind: {int(n): v for n, v in d.items()} for kind, d in v.items()} if k in ("wall", "cpu")
                 else {int(n): x for n, x in v.items()}) for k, v in data.items()}

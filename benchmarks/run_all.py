@@ -266,8 +266,7 @@ def main(argv=None) -> int:
     existing = args.out.read_text() if args.out.exists() else header(args.threads, args.quick)
     # a benchmark that failed keeps the table it had (its error is on stderr and in the exit code); where
     # the README has none, the error goes in its place
-    kept = {name for name, (_, (_, _, ok, _)) in zip(parts, results)
-            if not ok and begin_marker(name) in existing}
+    kept = {bench.name for bench, (_, _, ok, _) in results if not ok and begin_marker(bench.name) in existing}
     for name in kept:
         print(f"kept the README's earlier table of {name!r}: this run of it failed", file=sys.stderr)
     text = splice(existing, {name: value for name, value in parts.items() if name not in kept})

@@ -1,13 +1,16 @@
 """Newton with the exact sparse Hessian against the preconditioned L-BFGS, per quasistatic step.
 
-    python benchmarks/bench_newton.py [--threads 1] [--t-end 0.5] [--quick] [--methods lbfgs newton] [--no-scaling]
+    python benchmarks/bench_newton.py [--threads 1] [--t-end 0.5] [--quick] [--methods lbfgs newton-torch newton]
+                                      [--no-scaling]
 
 Two tables from one run:
 
 1. the section 4 scene (tethered_obstacles.toml) from its relaxation to ``--t-end``, once
    as it shipped before issue 16 (``"lbfgs"``: the preconditioned L-BFGS, the tether predictor)
    and once as shipped now (``"newton"``: the exact Hessian, the elastic push predictor), one
-   after the other in this process (benchmarks/_scenes.py): wall time per step, energy evaluations per step, and
+   after the other in this process (benchmarks/_scenes.py), and Newton once more with the Hessian's element
+   matrices in torch alone (``"newton-torch"``: ``TORCHMEMBRANE_NATIVE=off``, optim.native) beside the compiled
+   kernel it ships with: wall time per step, energy evaluations per step, and
    where the time goes (energy + gradient evaluations, Hessian or preconditioner builds,
    sparse factorizations, the re-parametrization before each step, the distance search,
    the rest);
@@ -34,7 +37,8 @@ def main(argv=None) -> None:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--t-end", type=float, default=0.5)
     parser.add_argument("--quick", action="store_true")
-    parser.add_argument("--methods", nargs="+", choices=("lbfgs", "newton"), default=["lbfgs", "newton"])
+    parser.add_argument("--methods", nargs="+", choices=("lbfgs", "newton-torch", "newton"),
+                        default=["lbfgs", "newton-torch", "newton"])
     parser.add_argument("--no-scaling", action="store_true", help="skip the table against resolution")
     args = parser.parse_args(argv)
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
@@ -106,14 +110,24 @@ def main(argv=None) -> None:
           + " | rest | Hessian builds / step | per build (ms) | converged | energy at the end (pN nm) |")
     print("|---" * (11 + len(parts)) + "|")
     reference = None
+    from torchmembrane.optim import native
+
     for method in args.methods:
-        run = build(Scene.from_dict(configured(base, method)))
+        run = build(Scene.from_dict(configured(base, method.removesuffix("-torch"))))
         sim = Simulation(run, t_end=t_end)
         clock.clear()
         calls.clear()
-        start = time.perf_counter()
-        records = list(sim)
-        wall = time.perf_counter() - start
+        kept = os.environ.get(native.ENV)
+        os.environ[native.ENV] = "off" if method.endswith("-torch") else (kept or "on")
+        try:
+            start = time.perf_counter()
+            records = list(sim)
+            wall = time.perf_counter() - start
+        finally:
+            if kept is None:
+                del os.environ[native.ENV]
+            else:
+                os.environ[native.ENV] = kept
         n = len(records)
         spent = {k: clock[k] for k in parts}
         rest = wall - sum(spent.values())

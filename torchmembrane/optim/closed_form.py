@@ -25,6 +25,7 @@ from __future__ import annotations
 import torch
 
 from ..geometry.vectors import dot
+from . import native
 
 A, B, P, Q, S = 1, 2, 3, 4, 5  # slots of r_1, r_2, r_11, r_12, r_22 in D
 
@@ -54,6 +55,13 @@ class StructuredBlocks:
         self.c = derivs.new_zeros((n, rank, rank))
         self.skews: dict[tuple[int, int], torch.Tensor] = {}  # (slot, slot) -> (N, 3): S(y) there
         self.scalars: dict[tuple[int, int], torch.Tensor] = {}  # (slot, slot) -> (N,): that times I
+
+    @classmethod
+    def from_parts(cls, w: torch.Tensor, c: torch.Tensor, scalars: dict, skews: dict) -> "StructuredBlocks":
+        """Blocks from a filled W (N, 6, 3, r), C (N, r, r) and the two tables, each place with its mirror."""
+        blocks = cls.__new__(cls)
+        blocks.w, blocks.c, blocks.scalars, blocks.skews = w, c, scalars, skews
+        return blocks
 
     @staticmethod
     def _add(table: dict, key: tuple[int, int], value: torch.Tensor) -> None:
@@ -115,7 +123,19 @@ class StructuredBlocks:
         per element; the basis at the p-th point of every element of one orientation is the same, so
         the sums over points and places of x phi_i phi_j^T and y phi_i phi_j^T are one matrix product
         per orientation.  A place (i, j) and its mirror (j, i) are taken together (x at both, y and -y).
+
+        On the CPU in float64 with one unknown per control point the compiled kernel computes the same
+        sums (optim.native; equal to round-off), else :meth:`_element_matrices_torch`.
         """
+        out = native.structured_element_matrices(phi, directions, index, self.w.reshape(self.w.shape[0], 6, 3, -1),
+                                                 self.c, self.scalars, self.skews, points_per_triangle)
+        if out is not None:
+            return out
+        return self._element_matrices_torch(phi, index, directions, points_per_triangle)
+
+    def _element_matrices_torch(self, phi: torch.Tensor, index: torch.Tensor, directions: torch.Tensor,
+                                points_per_triangle: int) -> torch.Tensor:
+        """:meth:`element_matrices` in torch: any device, dtype and number of unknowns per control point."""
         p, m = points_per_triangle, directions.shape[1]
         n, r = self.c.shape[0], self.c.shape[1]
         e, km = n // (2 * p), 12 * m
@@ -207,7 +227,20 @@ def surface_hessian(derivs: torch.Tensor, weights: torch.Tensor, mu_bend: float 
         w g'' gJ gJ^T + w g' HJ = (w g'' / (4 J^2) - w g' / (4 J^3)) gphi gphi^T + (w g' / (2J)) Hphi,
 
     so both share the columns gphi, gE, gF, gG and the Hphi term.
+
+    On the CPU in float64 the compiled kernel fills W, C and the blocks point by point (optim.native; equal
+    to round-off), else :func:`_surface_hessian_torch`.
     """
+    filled = native.surface_blocks(derivs, weights, mu_bend, slope, curvature)
+    if filled is None:
+        return _surface_hessian_torch(derivs, weights, mu_bend, slope, curvature)
+    return StructuredBlocks.from_parts(*filled)
+
+
+def _surface_hessian_torch(derivs: torch.Tensor, weights: torch.Tensor, mu_bend: float = 0.0,
+                           slope: torch.Tensor | None = None, curvature: torch.Tensor | None = None
+                           ) -> StructuredBlocks:
+    """:func:`surface_hessian` in torch: any device and dtype."""
     a, b = derivs[A], derivs[B]
     bending = mu_bend != 0.0
     blocks = StructuredBlocks(derivs, 8 if bending else 4)  # columns: gphi, gE, gF, gG [, gN, gT_11, gT_12, gT_22]

@@ -1,0 +1,275 @@
+/* The element matrices of structured point Hessians, for optim.closed_form.StructuredBlocks.
+ *
+ * Loaded by optim.native, which documents the arguments; the torch reference is
+ * StructuredBlocks._element_matrices_torch.  Per element of P points with twelve control points, one
+ * unknown each along v_u, and the point Hessians H = W C W^T + x I (i, j) + S(y) (i, j) in the slots
+ * D = (r, r_1, r_2, r_11, r_12, r_22):
+ *
+ *     out = sum_p G C G^T + [sum x (phi_i phi_j^T + phi_j phi_i^T)] o (v . v)
+ *                         + sum_c [sum y_c (phi_i phi_j^T - phi_j phi_i^T)] o (v x v)_c,
+ *
+ * G[u][col] = sum_(d, a) phi_d[u] v_u[a] W[d, a, col] and o the entrywise product.  The sums over
+ * the element's points are kept as stacks of rows (G^T, (G C)^T; phi_i and z = sum_j x_ij phi_j)
+ * and contracted once per element, so that the 12 x 12 accumulators stay in registers.
+ */
+#include <stdint.h>
+#include <stdlib.h>
+#include <string.h>
+
+#define K 12 /* control points of an element */
+
+/* acc[u][t] = sum_q a[q][u] b[q][t], q < n */
+static void gram(int64_t n, const double (*restrict a)[K], const double (*restrict b)[K], double acc[K][K])
+{
+    for (int u = 0; u < K; ++u) {
+        double row[K] = {0};
+        for (int64_t q = 0; q < n; ++q) {
+            const double x = a[q][u];
+            for (int t = 0; t < K; ++t)
+                row[t] += x * b[q][t];
+        }
+        memcpy(acc[u], row, sizeof row);
+    }
+}
+
+/* out = sum over the keys (i, j) with first slot i of value * phi_j; 0 when there is none (out untouched) */
+static inline int combine(int slot, int64_t n_keys, const int64_t *restrict keys, const double *restrict values,
+                          int64_t stride, const double *restrict f, double scale_diagonal, double *restrict out)
+{
+    double z[K] = {0}; /* local, so that it stays in registers */
+    int any = 0;
+    for (int64_t key = 0; key < n_keys; ++key) {
+        if (keys[2 * key] != slot)
+            continue;
+        const int64_t j = keys[2 * key + 1];
+        const double x = values[key * stride] * (j == slot ? scale_diagonal : 1.0);
+        for (int t = 0; t < K; ++t)
+            z[t] += x * f[j * K + t];
+        any = 1;
+    }
+    if (any)
+        memcpy(out, z, sizeof z);
+    return any;
+}
+
+static inline void elements(int64_t n_el, int64_t half, int64_t pts, const int64_t rank, const double *restrict phi,
+                     const double *restrict v, const double *restrict w, const double *restrict c, int64_t n_scal,
+                     const int64_t *restrict scal_keys, const double *restrict scal, int64_t n_skew,
+                     const int64_t *restrict skew_keys, const double *restrict skew, int64_t n_points,
+                     double *restrict out, double *restrict work)
+{
+    double (*gt)[K] = (double (*)[K])work;            /* (P R, K): G^T of every point */
+    double (*gct)[K] = gt + pts * rank;               /* (P R, K): (G C)^T */
+    double (*fs)[K] = gct + pts * rank;               /* (6 P, K): phi_i of the identity blocks */
+    double (*zs)[K] = fs + 6 * pts;                   /* (6 P, K): their z */
+    double (*fk)[K] = zs + 6 * pts;                   /* (6 P, K): phi_i of the cross-product blocks */
+    double (*zk)[K] = fk + 6 * pts;                   /* (3, 6 P, K): their z, component by component */
+    double fv[18][K], vt[3][K], dense[K][K], sc[K][K], sk[3][K][K];
+    int first_slots[6] = {0}; /* bit 1: a slot i of some identity block (i, j), bit 2: of a cross-product one */
+    for (int64_t key = 0; key < n_scal; ++key)
+        first_slots[scal_keys[2 * key]] |= 1;
+    for (int64_t key = 0; key < n_skew; ++key)
+        first_slots[skew_keys[2 * key]] |= 2;
+    for (int64_t el = 0; el < n_el; ++el) {
+        const int64_t o = el / half;
+        const double *ve = v + el * K * 3;
+        for (int a = 0; a < 3; ++a)
+            for (int u = 0; u < K; ++u)
+                vt[a][u] = ve[3 * u + a];
+        int64_t ns = 0, nk = 0;
+        for (int64_t p = 0; p < pts; ++p) {
+            const int64_t pt = el * pts + p;
+            const double *f = phi + (o * pts + p) * 6 * K; /* f[d K + u]: phi_d of control point u */
+            const double *wp = w + pt * 18 * rank, *cp = c + pt * rank * rank;
+            double (*g)[K] = gt + p * rank, (*gc)[K] = gct + p * rank;
+            for (int d = 0; d < 6; ++d)
+                for (int a = 0; a < 3; ++a)
+                    for (int u = 0; u < K; ++u)
+                        fv[3 * d + a][u] = f[d * K + u] * vt[a][u];
+            for (int64_t col = 0; col < rank; ++col) { /* G^T = W^T Psi */
+                double row[K] = {0};
+                for (int da = 0; da < 18; ++da) {
+                    const double x = wp[da * rank + col];
+                    if (x != 0.0)
+                        for (int u = 0; u < K; ++u)
+                            row[u] += x * fv[da][u];
+                }
+                memcpy(g[col], row, sizeof row);
+            }
+            for (int64_t col = 0; col < rank; ++col) { /* (G C)^T = C^T G^T */
+                double row[K] = {0};
+                for (int64_t k = 0; k < rank; ++k) {
+                    const double x = cp[k * rank + col];
+                    if (x != 0.0)
+                        for (int u = 0; u < K; ++u)
+                            row[u] += x * g[k][u];
+                }
+                memcpy(gc[col], row, sizeof row);
+            }
+            for (int i = 0; i < 6; ++i) { /* the blocks by first slot: sum_j x_ij phi_i phi_j^T = phi_i z^T */
+                const double *fi = f + i * K;
+                /* an i = i term is halved here: the sum is symmetrized once per element */
+                if ((first_slots[i] & 1) && combine(i, n_scal, scal_keys, scal + pt, n_points, f, 0.5, zs[ns]))
+                    memcpy(fs[ns++], fi, K * sizeof(double));
+                if (first_slots[i] & 2) { /* a slot with cross-product blocks: all three components, zero or not */
+                    for (int a = 0; a < 3; ++a)
+                        if (!combine(i, n_skew, skew_keys, skew + 3 * pt + a, 3 * n_points, f, 1.0,
+                                     zk[a * 6 * pts + nk]))
+                            memset(zk[a * 6 * pts + nk], 0, K * sizeof(double));
+                    memcpy(fk[nk++], fi, K * sizeof(double));
+                }
+            }
+        }
+        gram(pts * rank, (const double (*)[K])gct, (const double (*)[K])gt, dense);
+        gram(ns, (const double (*)[K])fs, (const double (*)[K])zs, sc);
+        for (int a = 0; a < 3; ++a)
+            gram(nk, (const double (*)[K])fk, (const double (*)[K])(zk + a * 6 * pts), sk[a]);
+        double *oe = out + el * K * K;
+        for (int u = 0; u < K; ++u)
+            for (int t = 0; t < K; ++t) {
+                const double *x = ve + 3 * u, *y = ve + 3 * t;
+                const double vv = x[0] * y[0] + x[1] * y[1] + x[2] * y[2];
+                const double c0 = x[1] * y[2] - x[2] * y[1], c1 = x[2] * y[0] - x[0] * y[2],
+                             c2 = x[0] * y[1] - x[1] * y[0];
+                double value = dense[u][t];
+                if (ns)
+                    value += (sc[u][t] + sc[t][u]) * vv;
+                if (nk)
+                    value += (sk[0][u][t] - sk[0][t][u]) * c0 + (sk[1][u][t] - sk[1][t][u]) * c1
+                             + (sk[2][u][t] - sk[2][t][u]) * c2;
+                oe[u * K + t] = value;
+            }
+    }
+}
+
+/* 0 on success, 1 if the workspace could not be allocated */
+int structured_element_matrices(int64_t n_el, int64_t half, int64_t pts, int64_t rank, const double *phi,
+                                const double *v, const double *w, const double *c, int64_t n_scal,
+                                const int64_t *scal_keys, const double *scal, int64_t n_skew,
+                                const int64_t *skew_keys, const double *skew, int64_t n_points, double *out)
+{
+    double *work = malloc(sizeof(double) * K * (2 * pts * rank + 36 * pts)); /* gt, gct; fs, zs, fk, zk */
+    if (work == NULL)
+        return 1;
+    /* constant ranks let the compiler unroll the column loops */
+    if (rank == 8)
+        elements(n_el, half, pts, 8, phi, v, w, c, n_scal, scal_keys, scal, n_skew, skew_keys, skew, n_points,
+                 out, work);
+    else if (rank == 4)
+        elements(n_el, half, pts, 4, phi, v, w, c, n_scal, scal_keys, scal, n_skew, skew_keys, skew, n_points,
+                 out, work);
+    else
+        elements(n_el, half, pts, rank, phi, v, w, c, n_scal, scal_keys, scal, n_skew, skew_keys, skew, n_points,
+                 out, work);
+    free(work);
+    return 0;
+}
+
+/* ---------------------------------------------------------------------------------------------------------
+ * The closed-form surface blocks themselves: optim.closed_form.surface_hessian point by point, filling
+ * W (N, 6, 3, R), C (N, R, R), the identity coefficients (3, N) at (r_1, r_1), (r_1, r_2), (r_2, r_2) and the
+ * axial vectors (7, N, 3) at (r_1, r_2), (r_1, r_11), (r_1, r_12), (r_1, r_22), (r_2, r_11), (r_2, r_12),
+ * (r_2, r_22), the places in sorted order.  R = 8 with bending (columns g_phi, g_E, g_F, g_G, g_N, g_T11,
+ * g_T12, g_T22), else 4.  The formulas and their derivation are in surface_hessian's docstring.
+ */
+#include <math.h>
+
+static inline double dot3(const double *x, const double *y) { return x[0] * y[0] + x[1] * y[1] + x[2] * y[2]; }
+
+static inline void cross3(const double *x, const double *y, double *out)
+{
+    out[0] = x[1] * y[2] - x[2] * y[1];
+    out[1] = x[2] * y[0] - x[0] * y[2];
+    out[2] = x[0] * y[1] - x[1] * y[0];
+}
+
+int surface_blocks_fill(int64_t n, const double *derivs, const double *weights, double mu, const double *slope,
+                        const double *curvature, double *w, double *c, double *scal, double *skew)
+{
+    const int bending = mu != 0.0;
+    const int64_t r = bending ? 8 : 4;
+    enum { A = 1, B = 2 };
+#define W(slot, x, col) wp[((slot) * 3 + (x)) * r + (col)]
+#define C(i, j) cp[(i) * r + (j)]
+    for (int64_t pt = 0; pt < n; ++pt) {
+        const double *a = derivs + (1 * n + pt) * 3, *b = derivs + (2 * n + pt) * 3;
+        double *wp = w + pt * 18 * r, *cp = c + pt * r * r;
+        memset(wp, 0, sizeof(double) * 18 * r);
+        memset(cp, 0, sizeof(double) * r * r);
+        const double e = dot3(a, a), f = dot3(a, b), g = dot3(b, b), phi = e * g - f * f, wt = weights[pt];
+        double hphi = 0.0, gphi2 = 0.0; /* the coefficients of Hphi and of g_phi g_phi^T */
+        if (slope != NULL) {
+            const double jac = sqrt(phi);
+            hphi += wt * slope[pt] / (2 * jac);
+            gphi2 += wt * (curvature[pt] / (4 * (jac * jac)) - slope[pt] / (4 * (jac * jac * jac)));
+        }
+        double t[3] = {0}, cr[3] = {0}, alpha = 0.0, beta = 0.0, gamma = 0.0;
+        if (bending) {
+            cross3(a, b, cr);
+            for (int k = 0; k < 3; ++k)
+                t[k] = dot3(cr, derivs + ((3 + k) * n + pt) * 3);
+            const double big_n = g * t[0] - 2 * f * t[1] + e * t[2], kappa = 0.5 * mu * wt;
+            const double p52 = pow(phi, -2.5), p72 = pow(phi, -3.5);
+            alpha = 2 * kappa * p52;
+            beta = 2 * kappa * big_n * p52;
+            gamma = -5 * kappa * big_n * p72;
+            hphi = hphi - 2.5 * kappa * (big_n * big_n) * p72;
+            gphi2 = gphi2 + 8.75 * kappa * (big_n * big_n) * pow(phi, -4.5);
+        }
+        for (int x = 0; x < 3; ++x) { /* the metric's columns g_E, g_F, g_G and g_phi = G g_E + E g_G - 2 F g_F */
+            W(A, x, 1) = 2 * a[x];
+            W(A, x, 2) = b[x];
+            W(B, x, 2) = a[x];
+            W(B, x, 3) = 2 * b[x];
+            for (int slot = A; slot <= B; ++slot)
+                W(slot, x, 0) = g * W(slot, x, 1) + e * W(slot, x, 3) - 2 * f * W(slot, x, 2);
+        }
+        C(1, 3) += hphi;
+        C(3, 1) += hphi;
+        C(2, 2) += -2 * hphi;
+        C(0, 0) += gphi2;
+        double s11 = 2 * hphi * g, s12 = -2 * hphi * f, s22 = 2 * hphi * e;
+        if (bending) {
+            const double coef[3] = {g, -2 * f, e}, factor[3] = {1.0, -2.0, 1.0};
+            const int col[3] = {3, 2, 1};
+            double w_sum[3] = {0}, *y = skew + pt * 3;
+            for (int k = 0; k < 3; ++k) {
+                const int slot = 3 + k, col_t = 5 + k;
+                const double *v = derivs + (slot * n + pt) * 3;
+                double bv[3], va[3];
+                cross3(b, v, bv);
+                cross3(v, a, va);
+                for (int x = 0; x < 3; ++x) {
+                    W(A, x, col_t) = bv[x];
+                    W(B, x, col_t) = va[x];
+                    W(slot, x, col_t) = cr[x];
+                }
+                for (int s = 0; s < 6; ++s)
+                    for (int x = 0; x < 3; ++x)
+                        W(s, x, 4) += coef[k] * W(s, x, col_t) + factor[k] * t[k] * W(s, x, col[k]);
+                C(col[k], col_t) += factor[k] * beta;
+                C(col_t, col[k]) += factor[k] * beta;
+                const double bc = beta * coef[k];
+                for (int x = 0; x < 3; ++x) {
+                    w_sum[x] += bc * v[x];
+                    y[((1 + k) * n) * 3 + x] = -bc * b[x]; /* (r_1, v): det(x, b, z) = -b . (x x z) */
+                    y[((4 + k) * n) * 3 + x] = bc * a[x];  /* (r_2, v): det(a, x, z) = a . (x x z) */
+                }
+            }
+            for (int x = 0; x < 3; ++x)
+                y[x] = w_sum[x]; /* (r_1, r_2): det(x, z, w) = w . (x x z) */
+            s22 += 2 * beta * t[0];
+            s12 += -2 * beta * t[1];
+            s11 += 2 * beta * t[2];
+            C(4, 4) += alpha;
+            C(4, 0) += gamma;
+            C(0, 4) += gamma;
+        }
+        scal[pt] = s11;
+        scal[n + pt] = s12;
+        scal[2 * n + pt] = s22;
+    }
+#undef W
+#undef C
+    return 0;
+}

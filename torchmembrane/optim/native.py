@@ -1,0 +1,240 @@
+"""A compiled kernel for the closed-form Hessian's element matrices, with the torch code as its fallback.
+
+The Newton solver builds the exact Hessian three or four times a time step, and at the section 4
+size (5376 points, 768 elements of 12 control points) its largest part is the element matrices of
+the closed-form surface blocks, sum_p Psi^T H Psi per element (optim.closed_form.StructuredBlocks).
+In torch that is a dozen batched products over tensors of a million numbers, 15-16 ms; the same sums
+written as loops over one element at a time, its accumulators in registers, take 4-5 ms
+(benchmarks/README.md).  ``hessian_kernel.c`` beside this file holds them.
+
+At the first use in a process the C file is compiled with the system's C compiler
+(``$CC``, else ``cc``) into a shared library under the cache folder (``$TORCHMEMBRANE_CACHE``,
+else ``$XDG_CACHE_HOME/torchmembrane``, else ``~/.cache/torchmembrane``), named by a hash of the
+source, the flags and the CPU, so that a library built for one CPU (``-march=native``) is never
+loaded on another; the file is written under a temporary name and renamed, so processes that
+compile at once (sweep workers) do not read each other's half-written files.  It is then loaded
+with ctypes, which releases the GIL for the call.
+
+Where there is no compiler, the compile fails, or ``TORCHMEMBRANE_NATIVE=off`` is set, the torch
+code runs instead (one RuntimeWarning says why, when the compiler is missing or failed); so does
+every call the kernel does not cover: a device other than the CPU, a dtype other than float64, or
+more than one unknown per control point.  The two agree to round-off (tests/test_native.py), not
+bitwise: the sums run in another order.
+"""
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import sysconfig
+import tempfile
+import threading
+import warnings
+from pathlib import Path
+
+import torch
+
+ENV = "TORCHMEMBRANE_NATIVE"  # "off": always the torch code; "on" or unset: the kernel where it applies
+CACHE_ENV = "TORCHMEMBRANE_CACHE"
+SOURCE = Path(__file__).with_name("hessian_kernel.c")
+FLAGS = ("-O3", "-std=c99", "-shared", "-fPIC")
+TUNED = ("-march=native",)  # tried first; without it where the compiler does not take it
+
+_lock = threading.Lock()
+_state: dict = {}  # "lib": the loaded library or None, "reason": why not
+
+
+def enabled() -> bool:
+    """Whether ``TORCHMEMBRANE_NATIVE`` allows the kernel ("on" or unset); any other value than "off" is an error."""
+    value = os.environ.get(ENV, "on").strip().lower()
+    if value not in ("on", "off"):
+        raise ValueError(f"{ENV} must be 'on' or 'off', got {os.environ[ENV]!r}")
+    return value == "on"
+
+
+def cache_dir() -> Path:
+    """The folder the compiled library goes to (see the module docstring)."""
+    if os.environ.get(CACHE_ENV):
+        return Path(os.environ[CACHE_ENV])
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "torchmembrane"
+
+
+def _cpu_signature() -> str:
+    """What -march=native compiles for: the CPU's model and flags where Linux says them, else the platform's name."""
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        lines = []
+    keep = [line for line in lines if line.split(":")[0].strip() in ("model name", "flags", "Features", "CPU part")]
+    return "\n".join(sorted(set(keep))) or platform.processor() or platform.machine()
+
+
+def _compiler() -> str | None:
+    name = os.environ.get("CC") or (sysconfig.get_config_var("CC") or "cc").split()[0]
+    return shutil.which(name)
+
+
+def _build(compiler: str) -> Path:
+    """Compile SOURCE (cached by hash) and return the library's path; raises RuntimeError if the compiler fails."""
+    source = SOURCE.read_bytes()
+    folder = cache_dir()
+    folder.mkdir(parents=True, exist_ok=True)
+    errors = []
+    for extra in (TUNED, ()):
+        flags = FLAGS + extra
+        key = hashlib.sha256(b"\0".join([source, " ".join(flags).encode(), _cpu_signature().encode(),
+                                         platform.machine().encode()])).hexdigest()[:16]
+        target = folder / f"hessian_kernel-{key}{sysconfig.get_config_var('SHLIB_SUFFIX') or '.so'}"
+        if target.exists():
+            return target
+        fd, tmp = tempfile.mkstemp(dir=folder, prefix=target.name + ".", suffix=".tmp")
+        os.close(fd)
+        try:
+            run = subprocess.run([compiler, *flags, str(SOURCE), "-o", tmp], capture_output=True, text=True)
+            if run.returncode == 0:
+                os.replace(tmp, target)
+                return target
+            errors.append(f"{' '.join(flags)}: {run.stderr.strip()[-500:]}")
+        finally:
+            if os.path.exists(tmp):
+                os.remove(tmp)
+    raise RuntimeError("; ".join(errors))
+
+
+def library():
+    """The loaded kernel library, or None (``status()`` says why); compiled at the first call in a process."""
+    if not enabled():
+        return None
+    with _lock:
+        if "lib" not in _state:
+            _state["lib"], _state["reason"] = None, ""
+            compiler = _compiler()
+            if compiler is None:
+                _state["reason"] = "no C compiler found ($CC or cc)"
+            else:
+                try:
+                    lib = ctypes.CDLL(str(_build(compiler)))
+                    fn = lib.structured_element_matrices
+                    fn.restype = ctypes.c_int
+                    fn.argtypes = [ctypes.c_int64] * 4 + [ctypes.c_void_p] * 4 + [ctypes.c_int64, ctypes.c_void_p,
+                                   ctypes.c_void_p] * 2 + [ctypes.c_int64, ctypes.c_void_p]
+                    fill = lib.surface_blocks_fill
+                    fill.restype = ctypes.c_int
+                    fill.argtypes = [ctypes.c_int64, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_double] + \
+                        [ctypes.c_void_p] * 6
+                    _state["lib"] = lib
+                except (OSError, RuntimeError) as err:
+                    _state["reason"] = f"the kernel did not build: {err}"
+            if _state["lib"] is None:
+                warnings.warn(f"torchmembrane: {_state['reason']}; the Hessian's element matrices use the torch "
+                              f"code (slower, the same to round-off). Set {ENV}=off to silence this.",
+                              RuntimeWarning, stacklevel=3)
+        return _state["lib"]
+
+
+def status() -> tuple[bool, str]:
+    """(whether the kernel is in use, why not)."""
+    if not enabled():
+        return False, f"{ENV}=off"
+    lib = library()
+    return lib is not None, _state.get("reason", "")
+
+
+def _reset() -> None:
+    """Forget the loaded library, so that the next call builds or finds it again (for the tests)."""
+    with _lock:
+        _state.clear()
+
+
+def applies(directions: torch.Tensor, w: torch.Tensor) -> bool:
+    """Whether the kernel covers this call: CPU, float64, one unknown per control point."""
+    return (directions.shape[1] == 1 and w.device.type == "cpu" and directions.device.type == "cpu"
+            and w.dtype == torch.float64 and directions.dtype == torch.float64)
+
+
+def structured_element_matrices(phi: torch.Tensor, directions: torch.Tensor, index: torch.Tensor, w: torch.Tensor,
+                                c: torch.Tensor, scalars: dict, skews: dict, points_per_triangle: int):
+    """(2E, 12, 12) the element matrices of StructuredBlocks by the kernel, or None where it does not apply.
+
+    Args:
+        phi: (6, N, 12) the basis in element order; index (N, 12); directions (C, 1, 3).
+        w: (N, 6, 3, r) and c (N, r, r): the blocks' W and C.
+        scalars: {(i, j): (N,)} the identity blocks, skews {(i, j): (N, 3)} the cross-product ones, each with
+            its mirror (j, i) (the kernel reads the keys with i <= j).
+    """
+    if not applies(directions, w):
+        return None
+    lib = library()
+    if lib is None:
+        return None
+    p, n, rank = points_per_triangle, c.shape[0], c.shape[1]
+    e = n // (2 * p)
+    f = phi.reshape(6, 2, e, p, 12)[:, :, 0].permute(1, 2, 0, 3).contiguous()  # (2, P, 6, 12): one per orientation
+    v = directions[index[::p], 0].reshape(2 * e, 12, 3).contiguous()  # v_u of each element's control points
+
+    def table(entries: dict, shape):
+        keys = sorted(key for key in entries if key[0] <= key[1])
+        if any(not 0 <= i < 6 for key in keys for i in key):
+            raise ValueError(f"block places must be slots 0..5 of (r, r_1, r_2, r_11, r_12, r_22), got {keys}")
+        if not keys:
+            return 0, torch.zeros(1, 2, dtype=torch.int64), w.new_zeros((1,) + shape)
+        return (len(keys), torch.tensor(keys, dtype=torch.int64),
+                torch.stack([entries[key].reshape((n,) + shape[1:]) for key in keys]).contiguous())
+
+    ns, scal_keys, scal = table(scalars, (n,))
+    nk, skew_keys, skew = table(skews, (n, 3))
+    w, c = w.contiguous(), c.contiguous()
+    out = w.new_empty(2 * e, 12, 12)
+    code = lib.structured_element_matrices(2 * e, e, p, rank, f.data_ptr(), v.data_ptr(), w.data_ptr(), c.data_ptr(),
+                                           ns, scal_keys.data_ptr(), scal.data_ptr(), nk, skew_keys.data_ptr(),
+                                           skew.data_ptr(), n, out.data_ptr())
+    if code != 0:
+        raise MemoryError("the element kernel could not allocate its workspace")
+    return out
+
+
+# the places the kernel fills, in sorted order: identity blocks, cross-product blocks (first slot <= second)
+SURFACE_SCALARS = ((1, 1), (1, 2), (2, 2))
+SURFACE_SKEWS = ((1, 2), (1, 3), (1, 4), (1, 5), (2, 3), (2, 4), (2, 5))
+
+
+def surface_blocks(derivs: torch.Tensor, weights: torch.Tensor, mu_bend: float, slope, curvature):
+    """optim.closed_form.surface_hessian's W, C and structured blocks by the kernel, or None where it does not apply.
+
+    Returns (w (N, 6, 3, r), c (N, r, r), scalars, skews) with r = 8 with bending, else 4; ``scalars``
+    {(i, j): (N,)} and ``skews`` {(i, j): (N, 3)} hold every place with its mirror, as StructuredBlocks keeps them.
+    """
+    tensors = [derivs, weights] + ([slope, curvature] if slope is not None else [])
+    if any(t.device.type != "cpu" or t.dtype != torch.float64 for t in tensors):
+        return None
+    lib = library()
+    if lib is None:
+        return None
+    n, rank = derivs.shape[1], 8 if mu_bend != 0.0 else 4
+    derivs, weights = derivs.contiguous(), weights.contiguous()
+    w = derivs.new_empty(n, 6, 3, rank)
+    c = derivs.new_empty(n, rank, rank)
+    scal = derivs.new_empty(len(SURFACE_SCALARS), n)
+    skew = derivs.new_zeros(len(SURFACE_SKEWS), n, 3)
+    if slope is not None:
+        slope, curvature = slope.contiguous(), curvature.contiguous()
+    lib.surface_blocks_fill(n, derivs.data_ptr(), weights.data_ptr(), float(mu_bend),
+                            None if slope is None else slope.data_ptr(),
+                            None if curvature is None else curvature.data_ptr(),
+                            w.data_ptr(), c.data_ptr(), scal.data_ptr(), skew.data_ptr())
+    scalars = {}
+    for (i, j), x in zip(SURFACE_SCALARS, scal):
+        scalars[(i, j)] = x
+        scalars[(j, i)] = x
+    skews = {}
+    if rank == 8:
+        for (i, j), y in zip(SURFACE_SKEWS, skew):
+            skews[(i, j)], skews[(j, i)] = y, -y
+    return w, c, scalars, skews
+
+
+__all__ = ["applies", "cache_dir", "enabled", "library", "status", "structured_element_matrices", "surface_blocks"]

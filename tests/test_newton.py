@@ -372,6 +372,30 @@ def test_closed_form_metric_blocks_equal_the_autograd_ones():
     assert torch.allclose(leading, closed[:, :9, :9], rtol=0, atol=1e-15 * float(auto.abs().max()))
 
 
+def test_the_symmetric_dirichlet_derivatives_are_the_autograd_ones():
+    """The closed-form first and second derivatives in (E, F, G) against metric_derivatives' autograd,
+    on the stretched and sheared metrics of a strongly perturbed sheet against a curved reference."""
+    from torchmembrane.energies.regularization import (MeshRegularity, symmetric_dirichlet_density,
+                                                       symmetric_dirichlet_derivatives)
+    from torchmembrane.geometry.vectors import dot
+    from torchmembrane.optim.closed_form import metric_derivatives
+
+    reference = perturbed_membrane(6, 6, amplitude=3.0, seed=5)
+    full = full_derivatives(perturbed_membrane(6, 6, amplitude=8.0, seed=6))
+    with torch.no_grad():
+        g0 = MeshRegularity(2.0, reference()).ref_metric
+
+    def density(e, f, g):
+        return symmetric_dirichlet_density(torch.stack([torch.stack([e, f], -1), torch.stack([f, g], -1)], -2), g0)
+
+    first, second = metric_derivatives(density, full)
+    a, b = full[1], full[2]
+    c_first, c_second = symmetric_dirichlet_derivatives(torch.stack([dot(a, a), dot(a, b), dot(b, b)], -1), g0)
+    assert float(second.abs().max()) > 1e-3
+    assert torch.allclose(c_first, first, rtol=0, atol=1e-12 * float(first.abs().max()))
+    assert torch.allclose(c_second, second, rtol=0, atol=1e-12 * float(second.abs().max()))
+
+
 @pytest.mark.parametrize("target", ["metric", "area"])
 def test_the_reparametrizer_exact_hessian_is_the_autograd_one(target):
     from torchmembrane.energies.base import integrate

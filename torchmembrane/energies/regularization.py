@@ -82,6 +82,34 @@ def symmetric_dirichlet_density(g: torch.Tensor, g0: torch.Tensor) -> torch.Tens
     return m / determinant(g0) + m / determinant(g) - 4.0
 
 
+def symmetric_dirichlet_derivatives(first_form: torch.Tensor, g0: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """First (N, 3) and second (N, 3, 3) derivatives of :func:`symmetric_dirichlet_density` in (E, F, G).
+
+    ``first_form`` (N, 3) holds (E, F, G), the metric g = [[E, F], [F, G]]; g0 (N, 2, 2).  With
+    m = G0 E - 2 F0 F + E0 G (linear: its gradient a = (G0, -2 F0, E0)), D = det g = E G - F^2
+    (its gradient b = (G, -2F, E), its Hessian B = [[0, 0, 1], [0, -2, 0], [1, 0, 0]]) and the
+    density h = m / det g0 + m / D - 4:
+
+        grad h = a / det g0 + a / D - m b / D^2,
+        grad^2 h = -(a b^T + b a^T) / D^2 - m B / D^2 + 2 m b b^T / D^3.
+
+    The closed form of what optim.closed_form.metric_derivatives gives by autograd, for the
+    re-parametrization's Hessian (tested against it).
+    """
+    e, f, g = first_form.unbind(-1)
+    e0, f0, g00 = g0[..., 0, 0], g0[..., 0, 1], g0[..., 1, 1]
+    a = torch.stack([g00, -2 * f0, e0], -1)
+    b = torch.stack([g, -2 * f, e], -1)
+    m = (a * first_form).sum(-1)
+    det, det0 = e * g - f**2, e0 * g00 - f0**2
+    first = a * (1 / det0 + 1 / det)[:, None] - (m / det**2)[:, None] * b
+    big_b = first_form.new_tensor([[0.0, 0.0, 1.0], [0.0, -2.0, 0.0], [1.0, 0.0, 0.0]])
+    ab = a[:, :, None] * b[:, None, :]
+    second = (-(ab + ab.transpose(1, 2)) / det[:, None, None] ** 2 - (m / det**2)[:, None, None] * big_b
+              + (2 * m / det**3)[:, None, None] * b[:, :, None] * b[:, None, :])
+    return first, second
+
+
 def _log_area_ratio_and_trace(g: torch.Tensor, g0: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """ln J = ln sqrt(det g / det g0) and tr(g0^-1 g), each (N,), for metrics g, g0 (N, 2, 2)."""
     det0 = determinant(g0)

@@ -107,19 +107,26 @@ def identity_element_matrices(blocks: torch.Tensor, phi: torch.Tensor, points_pe
     """(2E, 36, 36) sum over each element's points of Phi^T H Phi for free control points (Phi = phi kron I).
 
     ``blocks`` (N, 18, 18) and ``phi`` (6, N, 12) in element order (:func:`element_points`).  The
-    basis at the p-th point of every element of one orientation is the same, so the two contractions
-    run as large products: T = sum_d phi_d H, then sum_(p, f) T phi_f.  The same as
-    ``reduced_blocks`` with identity directions, summed per element, in about half the time.
-    ``quantities``: only the first k of (r, r_1, r_2, r_11, r_12, r_22) enter (the blocks vanish
-    beyond 3 k): a density of r and the first fundamental form (the re-parametrization's) has
-    k = 3, and its contractions cost a quarter of the full ones.
+    basis at the p-th point of every element of one orientation is the same, so with
+    B_(p, d, f) = phi_(p, d) phi_(p, f)^T (12, 12), one table per orientation,
+
+        out[(k, a), (l, b)] = sum_(p, d, f) H_p[(d, a), (f, b)] B_(p, d, f)[k, l]:
+
+    one product (E 9, P k^2) x (P k^2, 144) per orientation, the coefficients of every element's
+    nine (a, b) in its rows.  The same as ``reduced_blocks`` with identity directions, summed per
+    element.  ``quantities``: only the first k of (r, r_1, r_2, r_11, r_12, r_22) enter (the blocks
+    vanish beyond 3 k): a density of r and the first fundamental form (the re-parametrization's) has
+    k = 3, a product of a quarter the size.  At k = 3 and the section 4 size this takes half the time
+    of the two contractions (sum_d phi_d H, then with phi_f) it replaced; at k = 6 the same.
     """
     p, k = points_per_triangle, quantities
     e = blocks.shape[0] // (2 * p)
-    h = blocks[:, :3 * k, :3 * k].reshape(2, e, p, k, 3, k, 3)
+    h = blocks[:, :3 * k, :3 * k].reshape(2, e, p, k, 3, k, 3)  # (o, e, p, d, a, f, b)
+    coef = h.permute(0, 1, 4, 6, 2, 3, 5).reshape(2, e * 9, p * k * k)
     f = phi[:k].reshape(k, 2, e, p, 12)[:, :, 0].permute(1, 2, 0, 3)  # (2, P, k, 12)
-    t = torch.einsum("opdk,oepdafb->oepkafb", f, h)
-    return torch.einsum("oepkafb,opfl->oekalb", t, f).reshape(2 * e, 36, 36)
+    table = (f[:, :, :, None, :, None] * f[:, :, None, :, None, :]).reshape(2, p * k * k, 144)  # B_(p, d, f)
+    out = torch.bmm(coef, table).reshape(2, e, 3, 3, 12, 12).permute(0, 1, 4, 2, 5, 3)  # (o, e, k, a, l, b)
+    return out.reshape(2 * e, 36, 36)
 
 
 def point_hessian(blocks: torch.Tensor, phi: torch.Tensor, index: torch.Tensor, directions: torch.Tensor,

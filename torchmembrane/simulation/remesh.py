@@ -45,7 +45,8 @@ from torch import nn
 
 from ..energies.base import integrate
 from ..energies.boundary import edge_hold_penalty
-from ..energies.regularization import MeshRegularity, area_shear_density, symmetric_dirichlet_density
+from ..energies.regularization import (MeshRegularity, area_shear_density, symmetric_dirichlet_density,
+                                      symmetric_dirichlet_derivatives)
 from ..geometry import two_by_two
 from ..geometry.basis import PointBasis
 from ..geometry.surface import Geometry
@@ -168,7 +169,12 @@ class Reparametrizer(nn.Module):
         """
         basis = membrane.basis
         full = torch.stack(membrane._with_affine(membrane.derivatives(), basis.params[:, 0]))
-        first, second = metric_derivatives(self.metric_density(log_mean), full)
+        if self.target == "metric":  # closed form; autograd on (E, F, G) for the area target
+            a, b = full[1], full[2]
+            first, second = symmetric_dirichlet_derivatives(torch.stack([dot(a, a), dot(a, b), dot(b, b)], -1),
+                                                            self.mesh.ref_metric)
+        else:
+            first, second = metric_derivatives(self.metric_density(log_mean), full)
         tangents = torch.stack([old.r1, old.r2], dim=-1)  # (N, 3, 2)
         inv = torch.linalg.inv(old.metric)
         m = tangents @ inv @ old.second_form @ inv @ tangents.transpose(1, 2)  # (N, 3, 3)

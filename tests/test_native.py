@@ -59,12 +59,12 @@ def random_blocks(n, rank, scalars=True, skews=True, seed=7):
 def test_the_kernel_builds_where_there_is_a_compiler(fresh):
     used, reason = native.status()
     assert used, reason
-    built = list(fresh.glob("hessian_kernel-*"))
+    built = list(fresh.glob("kernels-*"))
     assert len(built) == 1 and not list(fresh.glob("*.tmp"))
     native._reset()
     before = built[0].stat().st_mtime_ns
     assert native.library() is not None  # found in the cache, not compiled again
-    assert built[0].stat().st_mtime_ns == before and list(fresh.glob("hessian_kernel-*")) == built
+    assert built[0].stat().st_mtime_ns == before and list(fresh.glob("kernels-*")) == built
 
 
 @has_compiler
@@ -184,3 +184,83 @@ def test_the_kernel_fills_the_surface_blocks_as_the_torch_code_does(fresh, mu_be
     dense = reference.result()
     assert float(dense.abs().max()) > 1.0
     assert close(surface_hessian(derivs, weights, mu_bend, slope, curvature).result(), dense)
+
+
+def moved_sheet_pair():
+    """A reference, an old shape and the membrane moved off it (the re-parametrization's inputs)."""
+    from torchmembrane.simulation.remesh import Reparametrizer
+
+    reference = perturbed_membrane(6, 6, amplitude=3.0, seed=7)
+    mem = perturbed_membrane(6, 6, amplitude=6.0, seed=8)
+    with torch.no_grad():
+        rep = Reparametrizer(reference(), hessian="exact")
+        old = mem()
+        gen = torch.Generator().manual_seed(1)
+        mem.control_points.add_(0.5 * torch.randn(mem.control_points.shape, generator=gen, dtype=torch.float64))
+    return rep, mem, old
+
+
+@has_compiler
+def test_the_kernel_gives_the_reparametrization_objective_and_its_gradient(fresh):
+    """The regularity and shape terms and their gradient in the control points, against the torch terms and autograd."""
+    from torchmembrane.energies.base import integrate
+    from torchmembrane.simulation.remesh import kernel_inputs, local_objective, surface_offset
+
+    rep, mem, old = moved_sheet_pair()
+    w_shape = 3.0
+    log_mean = rep.log_area_ratio(old)
+    geo = mem(second_order=False)
+    expected = rep.regularity(geo, log_mean) + 0.5 * w_shape * integrate(surface_offset(geo.points, old) ** 2, old.weights)
+    (expected_grad,) = torch.autograd.grad(expected, mem.control_points)
+    inputs = kernel_inputs(rep, mem, old, w_shape)
+    assert inputs is not None
+    value = local_objective(mem.derivatives(second_order=False), inputs)
+    (grad,) = torch.autograd.grad(value, mem.control_points)
+    assert float(expected.detach()) > 1.0 and float(expected_grad.abs().max()) > 0.1
+    assert abs(float(value.detach()) - float(expected.detach())) <= 1e-12 * float(expected.detach())
+    assert torch.allclose(grad, expected_grad, rtol=0, atol=1e-11 * float(expected_grad.abs().max()))
+
+
+def test_the_area_target_and_the_off_switch_keep_the_torch_objective(fresh, monkeypatch):
+    from torchmembrane.simulation.remesh import Reparametrizer, kernel_inputs
+
+    rep, mem, old = moved_sheet_pair()
+    with torch.no_grad():
+        area = Reparametrizer(mem(), target="area")
+    assert kernel_inputs(area, mem, old, 3.0) is None
+    monkeypatch.setenv(native.ENV, "off")
+    assert kernel_inputs(rep, mem, old, 3.0) is None
+
+
+@has_compiler
+def test_a_reparametrization_step_is_the_same_with_and_without_the_kernel(fresh, monkeypatch):
+    """Ten L-BFGS iterations from the same start: the kernel's round-off is all that differs."""
+    import copy
+
+    rep, mem, old = moved_sheet_pair()
+    other = copy.deepcopy(mem)
+    first = rep.step(mem)
+    monkeypatch.setenv(native.ENV, "off")
+    second = rep.step(other)
+    assert first.iterations == second.iterations
+    assert first.regularity < first.regularity_start
+    moved = float((mem.control_points - other.control_points).detach().abs().max())
+    assert moved < 1e-6, moved
+    assert abs(first.regularity - second.regularity) <= 1e-9 * second.regularity
+
+
+@has_compiler
+def test_the_kernel_builds_the_reparametrization_hessian_as_the_torch_code_does(fresh, monkeypatch):
+    """The exact preconditioner's matrix (element matrices of the regularity and shape blocks), kernel against torch."""
+    import scipy.sparse
+
+    rep, mem, old = moved_sheet_pair()
+    log_mean = rep.log_area_ratio(old)
+    n = mem.control_points.numel()
+    gram = scipy.sparse.csc_matrix((n, n))
+    kernel = rep.exact_preconditioner(mem, old, log_mean, 3.0, gram).matrix.toarray()
+    monkeypatch.setenv(native.ENV, "off")
+    reference = rep.exact_preconditioner(mem, old, log_mean, 3.0, gram).matrix.toarray()
+    scale = abs(reference).max()
+    assert scale > 1.0
+    assert abs(kernel - reference).max() <= 1e-12 * scale

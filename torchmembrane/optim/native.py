@@ -1,11 +1,19 @@
-"""A compiled kernel for the closed-form Hessian's element matrices, with the torch code as its fallback.
+"""Compiled kernels for the Newton step's hot loops, with the torch code as their fallback and reference.
 
-The Newton solver builds the exact Hessian three or four times a time step, and at the section 4
-size (5376 points, 768 elements of 12 control points) its largest part is the element matrices of
-the closed-form surface blocks, sum_p Psi^T H Psi per element (optim.closed_form.StructuredBlocks).
-In torch that is a dozen batched products over tensors of a million numbers, 15-16 ms; the same sums
-written as loops over one element at a time, its accumulators in registers, take 4-5 ms
-(benchmarks/README.md).  ``hessian_kernel.c`` beside this file holds them.
+A time step of the section 4 scene (5376 points, 768 elements of 12 control points) builds the exact
+Hessian three or four times and re-parametrizes once.  In torch each of these is a few dozen batched
+passes over tensors of a million numbers, bound by the passes, not by the arithmetic; ``kernels.c``
+beside this file does the same sums in loops over one point or one element at a time, the
+accumulators in registers (benchmarks/README.md, section newton, has the times):
+
+* :func:`surface_blocks`: the closed-form surface blocks W, C and their structured 3 x 3 parts
+  (optim.closed_form.surface_hessian);
+* :func:`structured_element_matrices`: their element matrices sum_p Psi^T H Psi
+  (optim.closed_form.StructuredBlocks.element_matrices), one unknown per control point;
+* :func:`reparametrize_element_matrices`: the re-parametrization's exact Hessian, element by element
+  (simulation.remesh.Reparametrizer.exact_preconditioner, metric target);
+* :func:`reparametrize_objective`: the re-parametrization's regularity and shape terms with their
+  gradient in (r, r_1, r_2) (simulation.remesh.local_objective), for its L-BFGS iterations.
 
 At the first use in a process the C file is compiled with the system's C compiler
 (``$CC``, else ``cc``) into a shared library under the cache folder (``$TORCHMEMBRANE_CACHE``,
@@ -17,9 +25,10 @@ with ctypes, which releases the GIL for the call.
 
 Where there is no compiler, the compile fails, or ``TORCHMEMBRANE_NATIVE=off`` is set, the torch
 code runs instead (one RuntimeWarning says why, when the compiler is missing or failed); so does
-every call the kernel does not cover: a device other than the CPU, a dtype other than float64, or
-more than one unknown per control point.  The two agree to round-off (tests/test_native.py), not
-bitwise: the sums run in another order.
+every call a kernel does not cover: a device other than the CPU (CUDA runs the torch code), a dtype
+other than float64, more than one unknown per control point, the re-parametrization's area target.
+Kernel and torch code agree to round-off (tests/test_native.py), not bitwise: the sums run in
+another order.
 """
 from __future__ import annotations
 
@@ -39,9 +48,10 @@ import torch
 
 ENV = "TORCHMEMBRANE_NATIVE"  # "off": always the torch code; "on" or unset: the kernel where it applies
 CACHE_ENV = "TORCHMEMBRANE_CACHE"
-SOURCE = Path(__file__).with_name("hessian_kernel.c")
+SOURCE = Path(__file__).with_name("kernels.c")
 FLAGS = ("-O3", "-std=c99", "-shared", "-fPIC")
 TUNED = ("-march=native",)  # tried first; without it where the compiler does not take it
+LIBS = ("-lm",)
 
 _lock = threading.Lock()
 _state: dict = {}  # "lib": the loaded library or None, "reason": why not
@@ -86,15 +96,15 @@ def _build(compiler: str) -> Path:
     errors = []
     for extra in (TUNED, ()):
         flags = FLAGS + extra
-        key = hashlib.sha256(b"\0".join([source, " ".join(flags).encode(), _cpu_signature().encode(),
+        key = hashlib.sha256(b"\0".join([source, " ".join(flags + LIBS).encode(), _cpu_signature().encode(),
                                          platform.machine().encode()])).hexdigest()[:16]
-        target = folder / f"hessian_kernel-{key}{sysconfig.get_config_var('SHLIB_SUFFIX') or '.so'}"
+        target = folder / f"kernels-{key}{sysconfig.get_config_var('SHLIB_SUFFIX') or '.so'}"
         if target.exists():
             return target
         fd, tmp = tempfile.mkstemp(dir=folder, prefix=target.name + ".", suffix=".tmp")
         os.close(fd)
         try:
-            run = subprocess.run([compiler, *flags, str(SOURCE), "-o", tmp], capture_output=True, text=True)
+            run = subprocess.run([compiler, *flags, str(SOURCE), "-o", tmp, *LIBS], capture_output=True, text=True)
             if run.returncode == 0:
                 os.replace(tmp, target)
                 return target
@@ -126,6 +136,12 @@ def library():
                     fill.restype = ctypes.c_int
                     fill.argtypes = [ctypes.c_int64, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_double] + \
                         [ctypes.c_void_p] * 6
+                    mats = lib.reparametrize_element_matrices
+                    mats.restype = ctypes.c_int
+                    mats.argtypes = [ctypes.c_int64] * 3 + [ctypes.c_void_p] * 8 + [ctypes.c_double, ctypes.c_void_p]
+                    objective = lib.reparametrize_objective
+                    objective.restype = ctypes.c_double
+                    objective.argtypes = [ctypes.c_int64] + [ctypes.c_void_p] * 8 + [ctypes.c_double, ctypes.c_void_p]
                     _state["lib"] = lib
                 except (OSError, RuntimeError) as err:
                     _state["reason"] = f"the kernel did not build: {err}"
@@ -237,4 +253,57 @@ def surface_blocks(derivs: torch.Tensor, weights: torch.Tensor, mu_bend: float, 
     return w, c, scalars, skews
 
 
-__all__ = ["applies", "cache_dir", "enabled", "library", "status", "structured_element_matrices", "surface_blocks"]
+def reparametrize_objective(derivs: torch.Tensor, s1: torch.Tensor, g0: torch.Tensor, w0: torch.Tensor,
+                            r_old: torch.Tensor, n_old: torch.Tensor, m_old: torch.Tensor, w_old: torch.Tensor,
+                            w_shape: float):
+    """The re-parametrization's regularity and shape terms and their gradient in D, by the kernel.
+
+    The sum R_local = sum_p w0 h(E, F, G) + W/2 sum_p w_old e^2 of simulation.remesh (metric target), from
+    the periodic part D (3, N, 3) of r, r_1, r_2 and the frozen inputs: s1 (N,), g0 (N, 3) as (E0, F0, G0),
+    w0 (N,), the old points and normals (N, 3), M (N, 3, 3) (simulation.remesh.offset_matrix) and the old
+    weights (N,).  Returns (R_local (), dR/dD (3, N, 3)), or None where the kernel does not apply.
+    """
+    tensors = [derivs, s1, g0, w0, r_old, n_old, m_old, w_old]
+    if any(t.device.type != "cpu" or t.dtype != torch.float64 for t in tensors):
+        return None
+    lib = library()
+    if lib is None:
+        return None
+    tensors = [t.contiguous() for t in tensors]
+    grad = derivs.new_empty(3, derivs.shape[1], 3)
+    value = lib.reparametrize_objective(derivs.shape[1], *(t.data_ptr() for t in tensors), float(w_shape),
+                                        grad.data_ptr())
+    return derivs.new_tensor(value), grad
+
+
+def reparametrize_element_matrices(phi: torch.Tensor, derivs: torch.Tensor, g0: torch.Tensor, w0: torch.Tensor,
+                                   r_old: torch.Tensor, n_old: torch.Tensor, m_old: torch.Tensor, w_old: torch.Tensor,
+                                   w_shape: float, points_per_triangle: int):
+    """(2E, 36, 36) the element matrices of the re-parametrization's exact Hessian (metric target), or None.
+
+    Every input in element order (optim.hessian.element_points): phi (6, N, 12); derivs (3, N, 3) r, r_1, r_2
+    with their affine part; g0 (N, 3) as (E0, F0, G0); w0 (N,); the old points and normals (N, 3);
+    M (N, 3, 3) (simulation.remesh.offset_matrix); the old weights (N,).  The same as
+    optim.hessian.identity_element_matrices of metric_blocks (quantities = 3) plus the shape block at (r, r)
+    (simulation.remesh.Reparametrizer.exact_preconditioner), to round-off.
+    """
+    tensors = [phi, derivs, g0, w0, r_old, n_old, m_old, w_old]
+    if any(t.device.type != "cpu" or t.dtype != torch.float64 for t in tensors):
+        return None
+    lib = library()
+    if lib is None:
+        return None
+    p, n = points_per_triangle, derivs.shape[1]
+    e = n // (2 * p)
+    f = phi[:3].reshape(3, 2, e, p, 12)[:, :, 0].permute(1, 2, 0, 3).contiguous()  # (2, P, 3, 12)
+    tensors = [t.contiguous() for t in tensors[1:]]
+    out = derivs.new_empty(2 * e, 36, 36)
+    code = lib.reparametrize_element_matrices(2 * e, e, p, f.data_ptr(), *(t.data_ptr() for t in tensors),
+                                              float(w_shape), out.data_ptr())
+    if code != 0:
+        raise MemoryError("the re-parametrization kernel could not allocate its workspace")
+    return out
+
+
+__all__ = ["applies", "cache_dir", "enabled", "library", "reparametrize_element_matrices", "reparametrize_objective",
+           "status", "structured_element_matrices", "surface_blocks"]

@@ -52,7 +52,7 @@ from ..geometry.basis import PointBasis
 from ..geometry.surface import Geometry
 from ..geometry.vectors import dot
 from ..membrane import Membrane
-from ..optim import PreconditionedLBFGS
+from ..optim import PreconditionedLBFGS, native
 from ..optim.closure import DeferredClosure
 from ..optim.closed_form import metric_blocks, metric_derivatives
 from ..optim.hessian import assemble, element_index, element_points, identity_element_matrices
@@ -78,6 +78,50 @@ def line_move(points: PointBasis, y: torch.Tensor, y_old: torch.Tensor) -> torch
     y_old to y (C, 3): sum_j phi_j(s_k) (y - y_old)_j, linear in y (the affine part cancels)."""
     change = (y - y_old)[points.index]  # (M, 12, 3)
     return torch.einsum("mk,mkc->mc", points.phi[0], change)
+
+
+def offset_matrix(old: Geometry) -> torch.Tensor:
+    """M (N, 3, 3) = T a^-1 b a^-1 T^T of the old surface (T = (r_1, r_2)): d^T M d = delta^T b delta in
+    :func:`surface_offset`, so e = d . n - 1/2 d^T M d and grad e = n - M d."""
+    tangents = torch.stack([old.r1, old.r2], dim=-1)  # (N, 3, 2)
+    inv = torch.linalg.inv(old.metric)
+    return tangents @ inv @ old.second_form @ inv @ tangents.transpose(1, 2)
+
+
+def kernel_inputs(reparametrizer: "Reparametrizer", membrane: Membrane, old: Geometry, w_shape: float):
+    """The frozen inputs of the compiled objective (optim.native.reparametrize_objective), or None where it
+    does not serve: the area target, ``TORCHMEMBRANE_NATIVE=off``, no compiler, or not CPU float64."""
+    if reparametrizer.target != "metric" or not native.enabled():
+        return None
+    g0 = reparametrizer.mesh.ref_metric
+    inputs = (membrane.basis.params[:, 0], torch.stack([g0[:, 0, 0], g0[:, 0, 1], g0[:, 1, 1]], -1),
+              reparametrizer.mesh.ref_weights, old.points, old.normals, offset_matrix(old), old.weights)
+    inputs = tuple(t.detach().contiguous() for t in inputs) + (float(w_shape),)
+    if any(t.device.type != "cpu" or t.dtype != torch.float64 for t in inputs[:-1]) or native.library() is None:
+        return None
+    return inputs
+
+
+class _LocalObjective(torch.autograd.Function):
+    """R_local(D) by the kernel, its gradient in D (computed with the value) given to autograd for the basis."""
+
+    @staticmethod
+    def forward(ctx, derivs, inputs):
+        value, grad = native.reparametrize_objective(derivs.detach(), *inputs)
+        ctx.save_for_backward(grad)
+        return value
+
+    @staticmethod
+    def backward(ctx, grad_output):
+        (grad,) = ctx.saved_tensors
+        return grad_output * grad, None
+
+
+def local_objective(derivs: torch.Tensor, inputs) -> torch.Tensor:
+    """The regularity (metric target) plus the shape term of R at D (3, N, 3), the periodic part of r, r_1,
+    r_2, by the compiled kernel, differentiable in D: what ``regularity(geo) + shape_term(geo)`` gives in
+    :meth:`Reparametrizer.step`, to round-off (tests/test_native.py), in a fifth of its time."""
+    return _LocalObjective.apply(derivs, inputs)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -166,29 +210,39 @@ class Reparametrizer(nn.Module):
         the shape term W/2 e^2 d sigma_old depends on r alone, with
         grad e = n_old - M d and grad^2 e = -M, M = T a^-1 b a^-1 T^T (T = (r_1, r_2) of the old
         surface), so its block is W w_old (grad e grad e^T - e M); the boundary term is ``gram``.
+
+        With the metric target on the CPU in float64 the compiled kernel builds the element matrices in one
+        pass (optim.native.reparametrize_element_matrices; equal to round-off), else the torch code below.
         """
         basis = membrane.basis
-        full = torch.stack(membrane._with_affine(membrane.derivatives(), basis.params[:, 0]))
-        if self.target == "metric":  # closed form; autograd on (E, F, G) for the area target
-            a, b = full[1], full[2]
-            first, second = symmetric_dirichlet_derivatives(torch.stack([dot(a, a), dot(a, b), dot(b, b)], -1),
-                                                            self.mesh.ref_metric)
-        else:
-            first, second = metric_derivatives(self.metric_density(log_mean), full)
-        tangents = torch.stack([old.r1, old.r2], dim=-1)  # (N, 3, 2)
-        inv = torch.linalg.inv(old.metric)
-        m = tangents @ inv @ old.second_form @ inv @ tangents.transpose(1, 2)  # (N, 3, 3)
-        d = full[0] - old.points
-        e = dot(d, old.normals) - 0.5 * (d[:, None, :] @ m @ d[:, :, None])[:, 0, 0]
-        grad_e = old.normals - (m @ d[:, :, None])[..., 0]
-        shape = w_shape * old.weights[:, None, None] * (grad_e[:, :, None] * grad_e[:, None, :] - e[:, None, None] * m)
+        full = torch.stack(membrane._with_affine(membrane.derivatives(second_order=False), basis.params[:, 0]))
         order, phi, index = element_points(basis)
-        blocks = metric_blocks(full[:, order], self.mesh.ref_weights[order], first[order], second[order],
-                               quantities=3)  # (N, 9, 9): R reads r, r_1 and r_2 alone
-        blocks[:, :3, :3] += shape[order]
-        x = membrane.control_points
         p = basis.points_per_triangle
-        mats = identity_element_matrices(blocks, phi, p, quantities=3)
+        m = offset_matrix(old)  # (N, 3, 3)
+        mats = None
+        if self.target == "metric":
+            g0 = self.mesh.ref_metric[order]
+            mats = native.reparametrize_element_matrices(
+                phi, full[:, order], torch.stack([g0[:, 0, 0], g0[:, 0, 1], g0[:, 1, 1]], -1),
+                self.mesh.ref_weights[order], old.points[order], old.normals[order], m[order], old.weights[order],
+                w_shape, p)
+        if mats is None:
+            if self.target == "metric":  # closed form; autograd on (E, F, G) for the area target
+                a, b = full[1], full[2]
+                first, second = symmetric_dirichlet_derivatives(
+                    torch.stack([dot(a, a), dot(a, b), dot(b, b)], -1), self.mesh.ref_metric)
+            else:
+                first, second = metric_derivatives(self.metric_density(log_mean), full)
+            d = full[0] - old.points
+            e = dot(d, old.normals) - 0.5 * (d[:, None, :] @ m @ d[:, :, None])[:, 0, 0]
+            grad_e = old.normals - (m @ d[:, :, None])[..., 0]
+            shape = w_shape * old.weights[:, None, None] * (grad_e[:, :, None] * grad_e[:, None, :]
+                                                            - e[:, None, None] * m)
+            blocks = metric_blocks(full[:, order], self.mesh.ref_weights[order], first[order], second[order],
+                                   quantities=3)  # (N, 9, 9): R reads r, r_1 and r_2 alone
+            blocks[:, :3, :3] += shape[order]
+            mats = identity_element_matrices(blocks, phi, p, quantities=3)
+        x = membrane.control_points
         mat = assemble(element_index(index, p), mats, 3, 3 * x.shape[0] * x.shape[1], keep=True) + gram
         return HessianApproximation(mat.tocsc(), None, definite=False).factorize(x)
 
@@ -208,10 +262,15 @@ class Reparametrizer(nn.Module):
         def shape_term(geo: Geometry) -> torch.Tensor:
             return 0.5 * w_shape * integrate(surface_offset(geo.points, old) ** 2, old.weights)
 
+        with torch.no_grad():
+            kernel = kernel_inputs(self, membrane, old, w_shape)  # None: the torch terms
+
         def objective() -> torch.Tensor:
-            geo = membrane(second_order=False)
             moved = line_move(line_basis, membrane.periodic_part(), old_y)  # (B, 3)
             boundary = edge_hold_penalty(moved, torch.zeros_like(moved), old_line.weights, 0.5 * w_line)
+            if kernel is not None:
+                return local_objective(membrane.derivatives(second_order=False), kernel) + boundary
+            geo = membrane(second_order=False)
             return self.regularity(geo, log_mean) + shape_term(geo) + boundary
 
         def forward():

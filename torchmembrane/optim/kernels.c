@@ -273,3 +273,159 @@ int surface_blocks_fill(int64_t n, const double *derivs, const double *weights, 
 #undef C
     return 0;
 }
+
+/* ---------------------------------------------------------------------------------------------------------
+ * The re-parametrization's local objective and its gradient (simulation.remesh.Reparametrizer, metric target):
+ *
+ *     R_local = sum_p w0_p h(E, F, G) + W/2 sum_p w_old,p e_p^2,
+ *     h = m / det g0 + m / det g - 4,  m = G0 E - 2 F0 F + E0 G,
+ *     e = d . n_old - 1/2 d^T M d,  d = r - r_old,  M = T a_old^-1 b_old a_old^-1 T^T,
+ *
+ * with grad_r e = n_old - M d, and h's gradient in (E, F, G) as in
+ * energies.regularization.symmetric_dirichlet_derivatives.  Inputs per point: D (3, N, 3) the periodic
+ * part of r, r_1, r_2 (r = (s1, 0, 0) + D_0, r_1 = e_x + D_1), s1 (N,), g0 (N, 3) as (E0, F0, G0),
+ * w0 (N,), r_old (N, 3), n_old (N, 3), M (N, 3, 3), w_old (N,).  Returns R_local; grad (3, N, 3) = dR/dD.
+ */
+double reparametrize_objective(int64_t n, const double *derivs, const double *s1, const double *g0,
+                               const double *w0, const double *r_old, const double *n_old, const double *m_old,
+                               const double *w_old, double w_shape, double *grad)
+{
+    double total = 0.0;
+    for (int64_t pt = 0; pt < n; ++pt) {
+        const double *dr = derivs + pt * 3, *d1 = derivs + (n + pt) * 3, *d2 = derivs + (2 * n + pt) * 3;
+        const double r[3] = {s1[pt] + dr[0], dr[1], dr[2]};
+        const double a[3] = {1.0 + d1[0], d1[1], d1[2]};
+        const double *b = d2;
+        const double e = dot3(a, a), f = dot3(a, b), g = dot3(b, b), det = e * g - f * f;
+        const double e0 = g0[3 * pt], f0 = g0[3 * pt + 1], gg0 = g0[3 * pt + 2], det0 = e0 * gg0 - f0 * f0;
+        const double m = gg0 * e - 2 * f0 * f + e0 * g;
+        const double w = w0[pt];
+        total += w * (m / det0 + m / det - 4.0);
+        /* dh/d(E, F, G) = a / det0 + a / det - m b / det^2 with a = (G0, -2 F0, E0), b = (G, -2F, E) */
+        const double inv = 1.0 / det0 + 1.0 / det, q = m / (det * det);
+        const double h_e = w * (gg0 * inv - q * g), h_f = w * (-2 * f0 * inv + 2 * q * f), h_g = w * (e0 * inv - q * e);
+        double d[3], md[3];
+        for (int x = 0; x < 3; ++x)
+            d[x] = r[x] - r_old[3 * pt + x];
+        const double *mm = m_old + 9 * pt, *nn = n_old + 3 * pt;
+        for (int x = 0; x < 3; ++x)
+            md[x] = mm[3 * x] * d[0] + mm[3 * x + 1] * d[1] + mm[3 * x + 2] * d[2];
+        const double off = dot3(d, nn) - 0.5 * dot3(d, md); /* e */
+        const double ws = w_shape * w_old[pt];
+        total += 0.5 * ws * off * off;
+        double *g_r = grad + 3 * pt, *g_1 = grad + 3 * (n + pt), *g_2 = grad + 3 * (2 * n + pt);
+        for (int x = 0; x < 3; ++x) {
+            g_r[x] = ws * off * (nn[x] - md[x]);
+            g_1[x] = 2 * h_e * a[x] + h_f * b[x];
+            g_2[x] = h_f * a[x] + 2 * h_g * b[x];
+        }
+    }
+    return total;
+}
+
+/* ---------------------------------------------------------------------------------------------------------
+ * The element matrices (2E, 36, 36) of the re-parametrization's exact Hessian (metric target; free control
+ * points, rows and columns (control point, xyz)): Reparametrizer.exact_preconditioner's metric_blocks plus
+ * the shape block, summed by optim.hessian.identity_element_matrices, in one pass.  Per point, in the slots
+ * (r, r_1, r_2):
+ *
+ *     H = W w_old (grad e grad e^T - e M) at (r, r)
+ *         + w0 [sum_ij h_ij u_i u_j^T + 2 h_E I (r_1, r_1) + h_F I (r_1, r_2), (r_2, r_1) + 2 h_G I (r_2, r_2)],
+ *
+ * u_E = (2 r_1, 0), u_F = (r_2, r_1), u_G = (0, 2 r_2) in (r_1, r_2), and h's derivatives in (E, F, G) as in
+ * energies.regularization.symmetric_dirichlet_derivatives; then per element
+ * out[(k, a), (l, b)] = sum_(p, d, f) H[(d, a), (f, b)] phi_d[k] phi_f[l], for a <= b as a sum of rows
+ * phi_d z_d^T (z_d = sum_f H[(d, a), (f, b)] phi_f), its mirror (b, a) the transpose.  Inputs in element
+ * order: phi (2, P, 3, 12) the basis' value and first derivatives, r, r_1, r_2 (3, N, 3) with the affine
+ * part, g0 (N, 3), w0 (N,), r_old, n_old (N, 3), M (N, 3, 3), w_old (N,).
+ */
+int reparametrize_element_matrices(int64_t n_el, int64_t half, int64_t pts, const double *phi, const double *derivs,
+                                   const double *g0, const double *w0, const double *r_old, const double *n_old,
+                                   const double *m_old, const double *w_old, double w_shape, double *out)
+{
+    const int64_t n = n_el * pts, rows = 3 * pts;
+    double *work = malloc(sizeof(double) * K * rows * 7); /* the rows phi_d, then z_d for the six (a, b) */
+    if (work == NULL)
+        return 1;
+    double (*fr)[K] = (double (*)[K])work;
+    static const int pa[6] = {0, 0, 0, 1, 1, 2}, pb[6] = {0, 1, 2, 1, 2, 2};
+    for (int64_t el = 0; el < n_el; ++el) {
+        const int64_t o = el / half;
+        for (int64_t p = 0; p < pts; ++p) {
+            const int64_t pt = el * pts + p;
+            const double *f = phi + (o * pts + p) * 3 * K;
+            const double *r = derivs + pt * 3, *a = derivs + (n + pt) * 3, *b = derivs + (2 * n + pt) * 3;
+            double h[9][9] = {{0}};
+            /* the shape block */
+            const double *mm = m_old + 9 * pt, *nn = n_old + 3 * pt;
+            double d[3], md[3], ge[3];
+            for (int x = 0; x < 3; ++x)
+                d[x] = r[x] - r_old[3 * pt + x];
+            for (int x = 0; x < 3; ++x)
+                md[x] = mm[3 * x] * d[0] + mm[3 * x + 1] * d[1] + mm[3 * x + 2] * d[2];
+            const double e = dot3(d, nn) - 0.5 * dot3(d, md), ws = w_shape * w_old[pt];
+            for (int x = 0; x < 3; ++x)
+                ge[x] = nn[x] - md[x];
+            for (int x = 0; x < 3; ++x)
+                for (int y = 0; y < 3; ++y)
+                    h[x][y] = ws * (ge[x] * ge[y] - e * mm[3 * x + y]);
+            /* the regularity: its derivatives in (E, F, G), then mapped to (r_1, r_2) */
+            const double ee = dot3(a, a), ff = dot3(a, b), gg = dot3(b, b), det = ee * gg - ff * ff;
+            const double e0 = g0[3 * pt], f0 = g0[3 * pt + 1], gg0 = g0[3 * pt + 2], det0 = e0 * gg0 - f0 * f0;
+            const double m = gg0 * ee - 2 * f0 * ff + e0 * gg, w = w0[pt];
+            const double av[3] = {gg0, -2 * f0, e0}, bv[3] = {gg, -2 * ff, ee};
+            const double inv = 1.0 / det0 + 1.0 / det, q = m / (det * det), q3 = 2 * m / (det * det * det);
+            const double big_b[3][3] = {{0, 0, 1}, {0, -2, 0}, {1, 0, 0}};
+            double first[3], second[3][3], u[3][6];
+            for (int i = 0; i < 3; ++i) {
+                first[i] = av[i] * inv - q * bv[i];
+                for (int j = 0; j < 3; ++j)
+                    second[i][j] = -(av[i] * bv[j] + bv[i] * av[j]) / (det * det) - q * big_b[i][j] + q3 * bv[i] * bv[j];
+            }
+            for (int x = 0; x < 3; ++x) {
+                u[0][x] = 2 * a[x], u[0][3 + x] = 0.0;
+                u[1][x] = b[x], u[1][3 + x] = a[x];
+                u[2][x] = 0.0, u[2][3 + x] = 2 * b[x];
+            }
+            for (int s = 0; s < 6; ++s)
+                for (int t = 0; t < 6; ++t) {
+                    double x = 0.0;
+                    for (int i = 0; i < 3; ++i)
+                        for (int j = 0; j < 3; ++j)
+                            x += second[i][j] * u[i][s] * u[j][t];
+                    h[3 + s][3 + t] = w * x;
+                }
+            for (int x = 0; x < 3; ++x) {
+                h[3 + x][3 + x] += w * 2 * first[0];
+                h[3 + x][6 + x] += w * first[1];
+                h[6 + x][3 + x] += w * first[1];
+                h[6 + x][6 + x] += w * 2 * first[2];
+            }
+            /* the rows of this point: phi_d, and z_d for each (a, b) */
+            for (int dd = 0; dd < 3; ++dd) {
+                memcpy(fr[3 * p + dd], f + dd * K, K * sizeof(double));
+                for (int c = 0; c < 6; ++c) {
+                    double z[K] = {0};
+                    for (int fs = 0; fs < 3; ++fs) {
+                        const double x = h[3 * dd + pa[c]][3 * fs + pb[c]];
+                        for (int l = 0; l < K; ++l)
+                            z[l] += x * f[fs * K + l];
+                    }
+                    memcpy(fr[rows * (1 + c) + 3 * p + dd], z, sizeof z);
+                }
+            }
+        }
+        double *oe = out + el * 36 * 36;
+        for (int c = 0; c < 6; ++c) {
+            double acc[K][K];
+            gram(rows, (const double (*)[K])fr, (const double (*)[K])(fr + rows * (1 + c)), acc);
+            for (int k = 0; k < K; ++k)
+                for (int l = 0; l < K; ++l) {
+                    oe[(3 * k + pa[c]) * 36 + 3 * l + pb[c]] = acc[k][l];
+                    oe[(3 * l + pb[c]) * 36 + 3 * k + pa[c]] = acc[k][l];
+                }
+        }
+    }
+    free(work);
+    return 0;
+}

@@ -8,9 +8,9 @@ Two tables from one run:
 1. the section 4 scene (tethered_obstacles.toml) from its relaxation to ``--t-end``, once
    as it shipped before issue 16 (``"lbfgs"``: the preconditioned L-BFGS, the tether predictor)
    and once as shipped now (``"newton"``: the exact Hessian, the elastic push predictor), one
-   after the other in this process (benchmarks/_scenes.py), and Newton once more with the Hessian's element
-   matrices in torch alone (``"newton-torch"``: ``TORCHMEMBRANE_NATIVE=off``, optim.native) beside the compiled
-   kernel it ships with: wall time per step, energy evaluations per step, and
+   after the other in this process (benchmarks/_scenes.py), and Newton once more with the torch code alone
+   (``"newton-torch"``: ``TORCHMEMBRANE_NATIVE=off``) beside the compiled kernels it ships with (optim.native):
+   wall time per step, energy evaluations per step, and
    where the time goes (energy + gradient evaluations, Hessian or preconditioner builds,
    sparse factorizations, the re-parametrization before each step, the distance search,
    the rest);

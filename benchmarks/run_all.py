@@ -105,7 +105,7 @@ BENCHMARKS: list[Benchmark] = [
         "bench_newton.py",
         "Newton with the exact sparse Hessian (solver.method = \"newton\") beside the preconditioned L-BFGS "
         "(the solver's default, which the section 4 scene used before issue 16) and beside itself with the "
-        "Hessian's element matrices in torch alone (newton-torch: TORCHMEMBRANE_NATIVE=off) on the section 4 "
+        "compiled kernels off (newton-torch: TORCHMEMBRANE_NATIVE=off, the torch code alone) on the section 4 "
         "scene, per step with where the time goes, and one Newton step against resolution.",
         args=("--t-end", "0.5"),
         quick_args=("--quick",),

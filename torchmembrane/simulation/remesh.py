@@ -120,7 +120,7 @@ class _LocalObjective(torch.autograd.Function):
 def local_objective(derivs: torch.Tensor, inputs) -> torch.Tensor:
     """The regularity (metric target) plus the shape term of R at D (3, N, 3), the periodic part of r, r_1,
     r_2, by the compiled kernel, differentiable in D: what ``regularity(geo) + shape_term(geo)`` gives in
-    :meth:`Reparametrizer.step`, to round-off (tests/test_native.py), in a fifth of its time."""
+    :meth:`Reparametrizer.step`, to round-off (tests/test_native.py), in one pass over the points."""
     return _LocalObjective.apply(derivs, inputs)
 
 

@@ -1,8 +1,15 @@
-/* The element matrices of structured point Hessians, for optim.closed_form.StructuredBlocks.
+/* Compiled kernels for the Newton step.  torchmembrane.optim.native compiles and loads this file and documents
+ * each function's arguments; the torch code each one replaces stays its fallback and its reference
+ * (tests/test_native.py):
  *
- * Loaded by optim.native, which documents the arguments; the torch reference is
- * StructuredBlocks._element_matrices_torch.  Per element of P points with twelve control points, one
- * unknown each along v_u, and the point Hessians H = W C W^T + x I (i, j) + S(y) (i, j) in the slots
+ *   structured_element_matrices     StructuredBlocks.element_matrices (optim.closed_form)
+ *   surface_blocks_fill             surface_hessian's W, C and 3 x 3 blocks (optim.closed_form)
+ *   reparametrize_objective         the re-parametrization's local terms and gradient (simulation.remesh)
+ *   reparametrize_element_matrices  its exact Hessian's element matrices (simulation.remesh)
+ *
+ * ---------------------------------------------------------------------------------------------------------
+ * The element matrices of structured point Hessians.  Per element of P points with twelve control points,
+ * one unknown each along v_u, and the point Hessians H = W C W^T + x I (i, j) + S(y) (i, j) in the slots
  * D = (r, r_1, r_2, r_11, r_12, r_22):
  *
  *     out = sum_p G C G^T + [sum x (phi_i phi_j^T + phi_j phi_i^T)] o (v . v)
@@ -12,6 +19,7 @@
  * the element's points are kept as stacks of rows (G^T, (G C)^T; phi_i and z = sum_j x_ij phi_j)
  * and contracted once per element, so that the 12 x 12 accumulators stay in registers.
  */
+#include <math.h>
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
@@ -172,8 +180,6 @@ int structured_element_matrices(int64_t n_el, int64_t half, int64_t pts, int64_t
  * (r_2, r_22), the places in sorted order.  R = 8 with bending (columns g_phi, g_E, g_F, g_G, g_N, g_T11,
  * g_T12, g_T22), else 4.  The formulas and their derivation are in surface_hessian's docstring.
  */
-#include <math.h>
-
 static inline double dot3(const double *x, const double *y) { return x[0] * y[0] + x[1] * y[1] + x[2] * y[2]; }
 
 static inline void cross3(const double *x, const double *y, double *out)

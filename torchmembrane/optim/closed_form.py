@@ -127,8 +127,8 @@ class StructuredBlocks:
         On the CPU in float64 with one unknown per control point the compiled kernel computes the same
         sums (optim.native; equal to round-off), else :meth:`_element_matrices_torch`.
         """
-        out = native.structured_element_matrices(phi, directions, index, self.w.reshape(self.w.shape[0], 6, 3, -1),
-                                                 self.c, self.scalars, self.skews, points_per_triangle)
+        out = native.structured_element_matrices(phi, directions, index, self.w, self.c,
+                                                 self.scalars, self.skews, points_per_triangle)
         if out is not None:
             return out
         return self._element_matrices_torch(phi, index, directions, points_per_triangle)

@@ -166,10 +166,14 @@ def _reset() -> None:
         _state.clear()
 
 
-def applies(directions: torch.Tensor, w: torch.Tensor) -> bool:
-    """Whether the kernel covers this call: CPU, float64, one unknown per control point."""
-    return (directions.shape[1] == 1 and w.device.type == "cpu" and directions.device.type == "cpu"
-            and w.dtype == torch.float64 and directions.dtype == torch.float64)
+def applies(*tensors: torch.Tensor) -> bool:
+    """Whether the kernels take these tensors: every one on the CPU in float64."""
+    return all(t.device.type == "cpu" and t.dtype == torch.float64 for t in tensors)
+
+
+def _library_for(*tensors: torch.Tensor):
+    """The loaded library when the kernels take these tensors (:func:`applies`), else None."""
+    return library() if applies(*tensors) else None
 
 
 def structured_element_matrices(phi: torch.Tensor, directions: torch.Tensor, index: torch.Tensor, w: torch.Tensor,
@@ -182,9 +186,7 @@ def structured_element_matrices(phi: torch.Tensor, directions: torch.Tensor, ind
         scalars: {(i, j): (N,)} the identity blocks, skews {(i, j): (N, 3)} the cross-product ones, each with
             its mirror (j, i) (the kernel reads the keys with i <= j).
     """
-    if not applies(directions, w):
-        return None
-    lib = library()
+    lib = _library_for(directions, w) if directions.shape[1] == 1 else None  # one unknown per control point
     if lib is None:
         return None
     p, n, rank = points_per_triangle, c.shape[0], c.shape[1]
@@ -224,10 +226,7 @@ def surface_blocks(derivs: torch.Tensor, weights: torch.Tensor, mu_bend: float, 
     Returns (w (N, 6, 3, r), c (N, r, r), scalars, skews) with r = 8 with bending, else 4; ``scalars``
     {(i, j): (N,)} and ``skews`` {(i, j): (N, 3)} hold every place with its mirror, as StructuredBlocks keeps them.
     """
-    tensors = [derivs, weights] + ([slope, curvature] if slope is not None else [])
-    if any(t.device.type != "cpu" or t.dtype != torch.float64 for t in tensors):
-        return None
-    lib = library()
+    lib = _library_for(derivs, weights, *([slope, curvature] if slope is not None else []))
     if lib is None:
         return None
     n, rank = derivs.shape[1], 8 if mu_bend != 0.0 else 4
@@ -264,9 +263,7 @@ def reparametrize_objective(derivs: torch.Tensor, s1: torch.Tensor, g0: torch.Te
     weights (N,).  Returns (R_local (), dR/dD (3, N, 3)), or None where the kernel does not apply.
     """
     tensors = [derivs, s1, g0, w0, r_old, n_old, m_old, w_old]
-    if any(t.device.type != "cpu" or t.dtype != torch.float64 for t in tensors):
-        return None
-    lib = library()
+    lib = _library_for(*tensors)
     if lib is None:
         return None
     tensors = [t.contiguous() for t in tensors]
@@ -288,9 +285,7 @@ def reparametrize_element_matrices(phi: torch.Tensor, derivs: torch.Tensor, g0: 
     (simulation.remesh.Reparametrizer.exact_preconditioner), to round-off.
     """
     tensors = [phi, derivs, g0, w0, r_old, n_old, m_old, w_old]
-    if any(t.device.type != "cpu" or t.dtype != torch.float64 for t in tensors):
-        return None
-    lib = library()
+    lib = _library_for(*tensors)
     if lib is None:
         return None
     p, n = points_per_triangle, derivs.shape[1]

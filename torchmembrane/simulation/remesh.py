@@ -88,18 +88,25 @@ def offset_matrix(old: Geometry) -> torch.Tensor:
     return tangents @ inv @ old.second_form @ inv @ tangents.transpose(1, 2)
 
 
-def kernel_inputs(reparametrizer: "Reparametrizer", membrane: Membrane, old: Geometry, w_shape: float):
+def first_form(metric: torch.Tensor) -> torch.Tensor:
+    """(N, 3) the numbers (E, F, G) of metrics (N, 2, 2), the layout the kernels take."""
+    return torch.stack([metric[:, 0, 0], metric[:, 0, 1], metric[:, 1, 1]], -1)
+
+
+def kernel_inputs(reparametrizer: "Reparametrizer", membrane: Membrane, old: Geometry, w_shape: float,
+                  offset: torch.Tensor | None = None):
     """The frozen inputs of the compiled objective (optim.native.reparametrize_objective), or None where it
-    does not serve: the area target, ``TORCHMEMBRANE_NATIVE=off``, no compiler, or not CPU float64."""
+    does not serve: the area target, ``TORCHMEMBRANE_NATIVE=off``, no compiler, or not CPU float64.
+    ``offset``: M (N, 3, 3) of the old surface when the caller has it (:func:`offset_matrix`)."""
     if reparametrizer.target != "metric" or not native.enabled():
         return None
-    g0 = reparametrizer.mesh.ref_metric
-    inputs = (membrane.basis.params[:, 0], torch.stack([g0[:, 0, 0], g0[:, 0, 1], g0[:, 1, 1]], -1),
-              reparametrizer.mesh.ref_weights, old.points, old.normals, offset_matrix(old), old.weights)
-    inputs = tuple(t.detach().contiguous() for t in inputs) + (float(w_shape),)
-    if any(t.device.type != "cpu" or t.dtype != torch.float64 for t in inputs[:-1]) or native.library() is None:
+    inputs = (membrane.basis.params[:, 0], first_form(reparametrizer.mesh.ref_metric),
+              reparametrizer.mesh.ref_weights, old.points, old.normals,
+              offset_matrix(old) if offset is None else offset, old.weights)
+    inputs = tuple(t.detach().contiguous() for t in inputs)
+    if not native.applies(*inputs) or native.library() is None:
         return None
-    return inputs
+    return inputs + (float(w_shape),)
 
 
 class _LocalObjective(torch.autograd.Function):
@@ -203,13 +210,15 @@ class Reparametrizer(nn.Module):
         return density
 
     @torch.no_grad()
-    def exact_preconditioner(self, membrane: Membrane, old: Geometry, log_mean: float, w_shape: float, gram):
+    def exact_preconditioner(self, membrane: Membrane, old: Geometry, log_mean: float, w_shape: float, gram,
+                             offset: torch.Tensor | None = None):
         """``apply(v) = H^-1 v`` with H the exact Hessian of R in the control points (shifted until definite).
 
         The regularity is a density of the first fundamental form (optim.closed_form.metric_blocks);
         the shape term W/2 e^2 d sigma_old depends on r alone, with
         grad e = n_old - M d and grad^2 e = -M, M = T a^-1 b a^-1 T^T (T = (r_1, r_2) of the old
-        surface), so its block is W w_old (grad e grad e^T - e M); the boundary term is ``gram``.
+        surface), so its block is W w_old (grad e grad e^T - e M); the boundary term is ``gram``; ``offset``
+        is M when the caller has it (:func:`offset_matrix`).
 
         With the metric target on the CPU in float64 the compiled kernel builds the element matrices in one
         pass (optim.native.reparametrize_element_matrices; equal to round-off), else the torch code below.
@@ -218,13 +227,11 @@ class Reparametrizer(nn.Module):
         full = torch.stack(membrane._with_affine(membrane.derivatives(second_order=False), basis.params[:, 0]))
         order, phi, index = element_points(basis)
         p = basis.points_per_triangle
-        m = offset_matrix(old)  # (N, 3, 3)
+        m = offset_matrix(old) if offset is None else offset  # (N, 3, 3)
         mats = None
         if self.target == "metric":
-            g0 = self.mesh.ref_metric[order]
             mats = native.reparametrize_element_matrices(
-                phi, full[:, order], torch.stack([g0[:, 0, 0], g0[:, 0, 1], g0[:, 1, 1]], -1),
-                self.mesh.ref_weights[order], old.points[order], old.normals[order], m[order], old.weights[order],
+                phi, full[:, order], first_form(self.mesh.ref_metric[order]), self.mesh.ref_weights[order], old.points[order], old.normals[order], m[order], old.weights[order],
                 w_shape, p)
         if mats is None:
             if self.target == "metric":  # closed form; autograd on (E, F, G) for the area target
@@ -263,7 +270,8 @@ class Reparametrizer(nn.Module):
             return 0.5 * w_shape * integrate(surface_offset(geo.points, old) ** 2, old.weights)
 
         with torch.no_grad():
-            kernel = kernel_inputs(self, membrane, old, w_shape)  # None: the torch terms
+            offset = offset_matrix(old)  # M of the old surface, for the kernels and the exact Hessian
+            kernel = kernel_inputs(self, membrane, old, w_shape, offset)  # None: the torch terms
 
         def objective() -> torch.Tensor:
             moved = line_move(line_basis, membrane.periodic_part(), old_y)  # (B, 3)
@@ -288,7 +296,7 @@ class Reparametrizer(nn.Module):
         gram = isotropic_point_gram(grid, params, weights)
         optimizer = PreconditionedLBFGS([membrane.control_points], max_iter=self.max_iter, grad_tol=1e-6)
         if self.hessian == "exact":  # built anew each call: one kept for 5 calls let the regularity grow
-            apply = self.exact_preconditioner(membrane, old, log_mean, w_shape, gram)  # 25 % faster per step
+            apply = self.exact_preconditioner(membrane, old, log_mean, w_shape, gram, offset)  # 25 % faster
         else:
             apply = local_hessian_preconditioner(membrane, local_energy, extra=[gram])
         optimizer.set_preconditioner(apply)

@@ -145,3 +145,17 @@ def test_run_rejects_a_thread_count_below_one(tmp_path):
     assert done.returncode == 2
     assert "--threads must be >= 1, got 0" in done.stderr
     assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("variable, value", [("TORCHMEMBRANE_NATIVE", "yes"), ("TORCHMEMBRANE_MALLOC", "jemalloc")])
+def test_a_bad_setting_in_the_environment_exits_2_naming_it_and_writes_nothing(tmp_path, variable, value):
+    """Checked before the run starts, whether or not the scene would reach the code that reads it."""
+    import os
+
+    out = tmp_path / "out"
+    done = subprocess.run([*CLI, "run", str(MINIMAL), "--out", str(out), "--no-progress"], capture_output=True,
+                          text=True, timeout=600, env={**os.environ, variable: value})
+    assert done.returncode == 2
+    assert done.stderr.startswith(f"error: {variable} must be") and value in done.stderr
+    assert "Traceback" not in done.stderr and done.stdout == ""
+    assert not out.exists()

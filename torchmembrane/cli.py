@@ -14,7 +14,7 @@ written); messages, warnings and the progress bar go to stderr.  Exit codes:
     1    the run failed (a non-finite energy, a disk that is full or read-only, ...); for a sweep:
          some runs failed (each one's error is in sweep.csv)
     2    bad input: the scene, the arguments, a run folder that cannot be used as asked, a sweep
-         key or value, a scheduler that cannot be reached
+         key or value, a scheduler that cannot be reached, a bad TORCHMEMBRANE_* setting
     3    the run finished, but some steps did not converge (listed on stderr); for a sweep: every
          run finished, some with steps that did not converge
     130  stopped by SIGINT, 143 by SIGTERM: checkpointed; the message says how to resume
@@ -284,6 +284,19 @@ def _warning(message, category, filename, lineno, file=None, line=None) -> str:
     return f"warning: {message}\n"
 
 
+def _check_settings() -> None:
+    """The environment variables torchmembrane reads (TORCHMEMBRANE_MALLOC, TORCHMEMBRANE_NATIVE), checked
+    before a command writes anything: a bad value is bad input (exit 2) with the variable named."""
+    from .optim import native
+    from .runtime import malloc_setting
+
+    for check in (malloc_setting, native.enabled):
+        try:
+            check()
+        except ValueError as err:
+            raise UsageError(str(err)) from None
+
+
 def main(argv=None) -> int:
     parser = _parser()
     args = parser.parse_args(argv)
@@ -301,6 +314,7 @@ def main(argv=None) -> int:
 
         bad_input += (SweepError,)
     try:
+        _check_settings()
         return commands[args.command](args)
     except SceneError as err:
         print(f"error: {in_file(err, args.scene) if hasattr(args, 'scene') else err}", file=sys.stderr)

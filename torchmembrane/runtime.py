@@ -52,16 +52,21 @@ def _glibc():
     return libc if hasattr(libc, "mallopt") else None
 
 
+def malloc_setting() -> str:
+    """``TORCHMEMBRANE_MALLOC`` as "kept" (also when unset) or "system"; any other value is an error that names it."""
+    setting = os.environ.get(ENV, "").strip().lower()
+    if setting not in ("", "kept", "system"):
+        raise ValueError(f"{ENV} must be 'kept' or 'system' (or unset), got {os.environ[ENV]!r}")
+    return setting or "kept"
+
+
 def keep_freed_memory() -> bool:
     """Make glibc's malloc keep freed memory for reuse (see the module docstring); whether it did.
 
     False where the C library is not glibc, or ``TORCHMEMBRANE_MALLOC=system`` is set.  Calling it
     again changes nothing more.
     """
-    setting = os.environ.get(ENV, "").strip().lower()
-    if setting not in ("", "kept", "system"):
-        raise ValueError(f"{ENV} must be 'kept' or 'system' (or unset), got {os.environ[ENV]!r}")
-    if setting == "system":
+    if malloc_setting() == "system":
         return False
     libc = _glibc()
     if libc is None:

@@ -1,7 +1,7 @@
 """Newton with the exact sparse Hessian against the preconditioned L-BFGS, per quasistatic step.
 
     python benchmarks/bench_newton.py [--threads 1] [--t-end 0.5] [--quick] [--methods lbfgs newton-torch newton]
-                                      [--no-scaling]
+                                      [--no-evaluation] [--no-scaling]
 
 Two tables from one run:
 
@@ -14,7 +14,11 @@ Two tables from one run:
    where the time goes (energy + gradient evaluations, Hessian or preconditioner builds,
    sparse factorizations, the re-parametrization before each step, the distance search,
    the rest);
-2. scaling: the time of one Newton step (relaxation, then one 0.1 s step) against the
+2. one energy + gradient of the solve (the issue's goal: 1.5 ms at the section 4 size), at the state
+   the last method's run ends in, with the compiled kernels and without them (interleaved, medians), and
+   where its time goes: the basis products, the surface fields (geometry.fused), the boundary and contact
+   samples the terms read, the terms themselves, the backward pass;
+3. scaling: the time of one Newton step (relaxation, then one 0.1 s step) against the
    number of unknowns.
 
 Each part's time is measured by wrapping the function that does it; a part called inside
@@ -39,6 +43,7 @@ def main(argv=None) -> None:
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--methods", nargs="+", choices=("lbfgs", "newton-torch", "newton"),
                         default=["lbfgs", "newton-torch", "newton"])
+    parser.add_argument("--no-evaluation", action="store_true", help="skip the energy + gradient table")
     parser.add_argument("--no-scaling", action="store_true", help="skip the table against resolution")
     args = parser.parse_args(argv)
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
@@ -140,6 +145,8 @@ def main(argv=None) -> None:
               + f" | {rest / n:.3f} | {calls['Hessian'] / n:.1f} | {1e3 * clock['Hessian'] / max(calls['Hessian'], 1):.0f} "
               f"| {sum(r.converged for r in records)}/{n} | {records[-1].energy:.4f} |")
 
+    if not args.no_evaluation:
+        evaluation_table(sim.problem, native)
     if args.no_scaling:
         return
     print("\nOne Newton step (the 0.1 s step after the relaxation) against resolution:\n")
@@ -158,6 +165,72 @@ def main(argv=None) -> None:
         unknowns = (n1 - 1) * (n2 + 2)
         print(f"| {n1} x {n2} | {unknowns} | {wall:.3f} | {record.evaluations} | {clock['Hessian']:.3f} | "
               f"{clock['evaluations']:.3f} | {clock['re-parametrization']:.3f} |")
+
+
+def evaluation_table(problem, native, repeat: int = 40) -> None:
+    """One energy + gradient of ``problem`` and its parts, kernels on and off interleaved (medians, ms)."""
+    import statistics
+    import time
+
+    import torch
+
+    mem = problem.membrane
+
+    def closure():
+        problem.closure()
+
+    def forward():
+        problem.membrane.zero_grad(set_to_none=True)
+        problem()
+
+    def products():
+        mem.derivatives()
+
+    derivs = mem.derivatives().detach().requires_grad_()
+
+    def fields():
+        mem.geometry_from_periodic(derivs)
+
+    with torch.no_grad():
+        geometry = mem()
+
+    def samples():
+        problem.inputs(geometry)
+
+    inputs = problem.inputs(geometry)  # the terms alone: their inputs computed once
+
+    def terms():
+        problem.energy(inputs)
+    rows = {"energy + gradient": closure, "forward": forward, "  basis products": products,
+            "  surface fields": fields, "  boundary and contact samples": samples, "  the terms": terms}
+    times = {(name, mode): [] for name in rows for mode in ("on", "off")}
+    kept = os.environ.get(native.ENV)
+    try:
+        for _ in range(repeat):
+            for mode in ("on", "off"):
+                os.environ[native.ENV] = mode
+                for name, fn in rows.items():
+                    start = time.perf_counter()
+                    fn()
+                    times[(name, mode)].append(time.perf_counter() - start)
+    finally:
+        if kept is None:
+            os.environ.pop(native.ENV, None)
+        else:
+            os.environ[native.ENV] = kept
+    med = {key: 1e3 * statistics.median(v[2:]) for key, v in times.items()}  # the first two as warm-up
+    n, c = mem.basis.params.shape[0], mem.control_points.numel() // 3
+    print(f"\nOne energy + gradient of the solve at the end of the run ({n} points, "
+          f"{c} control points; goal 1.5 ms), compiled kernels on and off interleaved, "
+          f"median of {repeat - 2} (ms); the forward's parts are timed alone, with the graph built:\n")
+    print("| part | kernels (ms) | torch code (ms) | kernels / torch |")
+    print("|---|---|---|---|")
+    for name in rows:
+        on, off = med[(name, "on")], med[(name, "off")]
+        print(f"| {name} | {on:.2f} | {off:.2f} | {on / off:.2f} |")
+    back_on = med[("energy + gradient", "on")] - med[("forward", "on")]
+    back_off = med[("energy + gradient", "off")] - med[("forward", "off")]
+    print(f"| backward (the difference) | {back_on:.2f} | {back_off:.2f} | {back_on / back_off:.2f} |")
 
 
 if __name__ == "__main__":

@@ -28,3 +28,16 @@ def _load_script(relative: str):
 def load_script():
     """``load_script("experiments/tube_probe.py")`` imports that script (see _load_script)."""
     return _load_script
+
+
+@pytest.fixture
+def fresh(tmp_path, monkeypatch):
+    """The compiled kernels (optim.native) with a cache folder of their own and no library loaded yet;
+    the process's state is restored afterwards."""
+    from torchmembrane.optim import native
+
+    monkeypatch.setenv(native.CACHE_ENV, str(tmp_path))
+    monkeypatch.delenv(native.ENV, raising=False)
+    native._reset()
+    yield tmp_path
+    native._reset()

@@ -15,16 +15,6 @@ from torchmembrane.testing import perturbed_membrane
 has_compiler = pytest.mark.skipif(native._compiler() is None, reason="no C compiler on this machine")
 
 
-@pytest.fixture
-def fresh(tmp_path, monkeypatch):
-    """A cache folder of its own and no library loaded yet; the process's state is restored afterwards."""
-    monkeypatch.setenv(native.CACHE_ENV, str(tmp_path))
-    monkeypatch.delenv(native.ENV, raising=False)
-    native._reset()
-    yield tmp_path
-    native._reset()
-
-
 def sheet(seed=4):
     mem = perturbed_membrane(5, 5, amplitude=2.0, seed=seed)
     order, phi, index = element_points(mem.basis)

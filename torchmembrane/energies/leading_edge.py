@@ -25,7 +25,8 @@ import torch
 from torch import nn
 
 from .. import _checks
-from ..geometry.surface import Geometry, _safe_sqrt
+from ..geometry.fused import _safe_sqrt
+from ..geometry.surface import Geometry
 from .base import EnergyInputs, geometry_of, integrate
 
 

@@ -22,7 +22,7 @@ import dataclasses
 
 import torch
 
-from .vectors import dot
+from .fused import surface_fields, torch_fields
 
 
 @dataclasses.dataclass(frozen=True)
@@ -69,17 +69,6 @@ class Geometry:
         return self.points.shape[0]
 
 
-def _safe_sqrt(x: torch.Tensor) -> torch.Tensor:
-    """sqrt(max(x, 0)) with a zero (not infinite) gradient where x <= 0.
-
-    Used for sqrt(H^2 - K), which vanishes at umbilic points (a flat sheet is umbilic
-    everywhere); there the principal curvatures are not differentiable and we take the
-    zero subgradient.
-    """
-    positive = x > 0
-    return torch.where(positive, torch.sqrt(torch.where(positive, x, torch.ones_like(x))), torch.zeros_like(x))
-
-
 def geometry_from_derivatives(derivs: torch.Tensor, params: torch.Tensor, param_weights: torch.Tensor) -> Geometry:
     """Geometry from the position and its derivatives.
 
@@ -92,23 +81,17 @@ def geometry_from_derivatives(derivs: torch.Tensor, params: torch.Tensor, param_
     Returns:
         Geometry with ``weights = param_weights * sqrt(a)``.
     """
+    fields = surface_fields(derivs)  # one compiled pass where it applies (geometry.fused), else torch
     r, r1, r2, *second = derivs
-    cross = torch.linalg.cross(r1, r2, dim=-1)  # (N, 3)
-    jac = torch.linalg.vector_norm(cross, dim=-1)  # (N,) sqrt(a)
-    n = cross / jac[:, None]
-    a11, a12, a22 = dot(r1, r1), dot(r1, r2), dot(r2, r2)
-    metric = torch.stack([torch.stack([a11, a12], -1), torch.stack([a12, a22], -1)], -2)
+    if fields is None:
+        fields = torch_fields(r1, r2, tuple(second))
+    n, metric, jac, *curved = fields
     first = dict(params=params, points=r, r1=r1, r2=r2, normals=n, metric=metric, area_element=jac,
                  weights=param_weights * jac)
     if not second:  # first order only: no second form, no curvatures
         return Geometry(**first, r11=None, r12=None, r22=None, second_form=None, mean_curvature=None,
                         gaussian_curvature=None, k1=None, k2=None)
     r11, r12, r22 = second
-    b11, b12, b22 = dot(r11, n), dot(r12, n), dot(r22, n)
-    det_a = jac**2
-    mean = -(a22 * b11 - 2 * a12 * b12 + a11 * b22) / (2 * det_a)
-    gauss = (b11 * b22 - b12**2) / det_a
-    root = _safe_sqrt(mean**2 - gauss)
-    second_form = torch.stack([torch.stack([b11, b12], -1), torch.stack([b12, b22], -1)], -2)
+    second_form, mean, gauss, k1, k2 = curved
     return Geometry(**first, r11=r11, r12=r12, r22=r22, second_form=second_form, mean_curvature=mean,
-                    gaussian_curvature=gauss, k1=mean - root, k2=mean + root)
+                    gaussian_curvature=gauss, k1=k1, k2=k2)

@@ -6,6 +6,7 @@
  *   surface_blocks_fill             surface_hessian's W, C and 3 x 3 blocks (optim.closed_form)
  *   reparametrize_objective         the re-parametrization's local terms and gradient (simulation.remesh)
  *   reparametrize_element_matrices  its exact Hessian's element matrices (simulation.remesh)
+ *   surface_fields, _vjp            the pointwise surface fields and their backward pass (geometry.fused)
  *
  * ---------------------------------------------------------------------------------------------------------
  * The element matrices of structured point Hessians.  Per element of P points with twelve control points,
@@ -433,5 +434,109 @@ int reparametrize_element_matrices(int64_t n_el, int64_t half, int64_t pts, cons
         }
     }
     free(work);
+    return 0;
+}
+
+/* ---------------------------------------------------------------------------------------------------------
+ * The pointwise surface fields and their vector-Jacobian product (geometry.surface, geometry.fused).  From
+ * D = (r, r_1, r_2[, r_11, r_12, r_22]) (k, N, 3), k = 3 or 6, with c = r_1 x r_2:
+ *
+ *     J = |c|,  n = c / J,  (E, F, G) = (r_1.r_1, r_1.r_2, r_2.r_2),  b_ij = r_ij . n,
+ *     H = -(G b_11 - 2 F b_12 + E b_22) / (2 J^2),  K = (b_11 b_22 - b_12^2) / J^2,
+ *     k_1,2 = H -+ sqrt((H^2 - K)_+).
+ *
+ * metric and second (N, 2, 2) as [[E, F], [F, G]] and [[b_11, b_12], [b_12, b_22]]; the second-order outputs
+ * are read and written only for k = 6.  The product takes the cotangents of every output and writes
+ * dL/dD for the slots 1..k-1 (the position slot's is its own cotangent; a NULL cotangent is zero), in reverse
+ * order of the forward:
+ * principal curvatures (zero gradient of the root where H^2 - K <= 0, as geometry.fused._safe_sqrt),
+ * H and K, b_ij = r_ij . n, the metric, n = c / J, c = r_1 x r_2.
+ */
+/* n = (r_1 x r_2) / J, J = |r_1 x r_2|, 1 / J and the metric (E, F, G) at one point */
+static inline void first_order(const double *t1, const double *t2, double nv[3], double *j, double *inv_j,
+                               double *e, double *f, double *g)
+{
+    double c[3];
+    cross3(t1, t2, c);
+    *j = sqrt(dot3(c, c));
+    *inv_j = 1.0 / *j;
+    for (int a = 0; a < 3; ++a)
+        nv[a] = c[a] * *inv_j;
+    *e = dot3(t1, t1), *f = dot3(t1, t2), *g = dot3(t2, t2);
+}
+
+int surface_fields(int64_t n, int64_t k, const double *restrict d, double *restrict normals,
+                   double *restrict metric, double *restrict jac, double *restrict second, double *restrict mean,
+                   double *restrict gauss, double *restrict k1, double *restrict k2)
+{
+    for (int64_t i = 0; i < n; ++i) {
+        const double *t1 = d + (n + i) * 3, *t2 = d + (2 * n + i) * 3;
+        double nv[3], j, inv_j, e, f, g;
+        first_order(t1, t2, nv, &j, &inv_j, &e, &f, &g);
+        memcpy(normals + 3 * i, nv, sizeof nv);
+        metric[4 * i] = e, metric[4 * i + 1] = f, metric[4 * i + 2] = f, metric[4 * i + 3] = g;
+        jac[i] = j;
+        if (k < 6)
+            continue;
+        const double b11 = dot3(d + (3 * n + i) * 3, nv), b12 = dot3(d + (4 * n + i) * 3, nv);
+        const double b22 = dot3(d + (5 * n + i) * 3, nv), inv_det = inv_j * inv_j;
+        second[4 * i] = b11, second[4 * i + 1] = b12, second[4 * i + 2] = b12, second[4 * i + 3] = b22;
+        const double h = -0.5 * (g * b11 - 2.0 * f * b12 + e * b22) * inv_det;
+        const double kg = (b11 * b22 - b12 * b12) * inv_det, disc = h * h - kg;
+        const double root = disc > 0.0 ? sqrt(disc) : 0.0;
+        mean[i] = h, gauss[i] = kg, k1[i] = h - root, k2[i] = h + root;
+    }
+    return 0;
+}
+
+#define AT(p, i) ((p) ? (p)[i] : 0.0) /* a cotangent not given (NULL) is zero */
+
+int surface_fields_vjp(int64_t n, int64_t k, const double *restrict d, const double *restrict g_normals,
+                       const double *restrict g_metric, const double *restrict g_jac, const double *restrict g_second,
+                       const double *restrict g_mean, const double *restrict g_gauss, const double *restrict g_k1,
+                       const double *restrict g_k2, double *restrict out)
+{
+    for (int64_t i = 0; i < n; ++i) {
+        const double *t1 = d + (n + i) * 3, *t2 = d + (2 * n + i) * 3;
+        double nv[3], j, inv_j, e, f, g;
+        first_order(t1, t2, nv, &j, &inv_j, &e, &f, &g);
+        double ge = AT(g_metric, 4 * i), gf = AT(g_metric, 4 * i + 1) + AT(g_metric, 4 * i + 2);
+        double gg = AT(g_metric, 4 * i + 3), gj = AT(g_jac, i);
+        double gn[3] = {AT(g_normals, 3 * i), AT(g_normals, 3 * i + 1), AT(g_normals, 3 * i + 2)};
+        if (k == 6) {
+            const double *p = d + (3 * n + i) * 3, *q = d + (4 * n + i) * 3, *s = d + (5 * n + i) * 3;
+            const double b11 = dot3(p, nv), b12 = dot3(q, nv), b22 = dot3(s, nv), inv_det = inv_j * inv_j;
+            const double num = g * b11 - 2.0 * f * b12 + e * b22, h = -0.5 * num * inv_det;
+            const double m = b11 * b22 - b12 * b12, kg = m * inv_det, disc = h * h - kg;
+            double gh = AT(g_mean, i) + AT(g_k1, i) + AT(g_k2, i), gk = AT(g_gauss, i);
+            if (disc > 0.0 && (g_k1 || g_k2)) { /* k_1,2 = H -+ root, root = sqrt(H^2 - K) */
+                const double gdisc = 0.5 * (AT(g_k2, i) - AT(g_k1, i)) / sqrt(disc);
+                gh += 2.0 * h * gdisc;
+                gk -= gdisc;
+            }
+            const double gnum = -0.5 * gh * inv_det, gmm = gk * inv_det; /* H = -num / (2 J^2), K = m / J^2 */
+            gj += (gh * num - 2.0 * gk * m) * inv_det * inv_j;
+            const double gb11 = AT(g_second, 4 * i) + gnum * g + gmm * b22;
+            const double gb12 = AT(g_second, 4 * i + 1) + AT(g_second, 4 * i + 2) - 2.0 * gnum * f - 2.0 * gmm * b12;
+            const double gb22 = AT(g_second, 4 * i + 3) + gnum * e + gmm * b11;
+            ge += gnum * b22, gf -= 2.0 * gnum * b12, gg += gnum * b11;
+            double *op = out + (3 * n + i) * 3, *oq = out + (4 * n + i) * 3, *os = out + (5 * n + i) * 3;
+            for (int a = 0; a < 3; ++a) { /* b_ij = r_ij . n */
+                op[a] = gb11 * nv[a], oq[a] = gb12 * nv[a], os[a] = gb22 * nv[a];
+                gn[a] += gb11 * p[a] + gb12 * q[a] + gb22 * s[a];
+            }
+        }
+        const double along = dot3(nv, gn);
+        double gc[3], x1[3], x2[3];
+        for (int a = 0; a < 3; ++a) /* n = c / J, J = |c| */
+            gc[a] = (gn[a] - along * nv[a]) * inv_j + gj * nv[a];
+        cross3(t2, gc, x1); /* c = r_1 x r_2 */
+        cross3(gc, t1, x2);
+        double *o1 = out + (n + i) * 3, *o2 = out + (2 * n + i) * 3;
+        for (int a = 0; a < 3; ++a) {
+            o1[a] = 2.0 * ge * t1[a] + gf * t2[a] + x1[a];
+            o2[a] = gf * t1[a] + 2.0 * gg * t2[a] + x2[a];
+        }
+    }
     return 0;
 }

@@ -1,8 +1,9 @@
 """Compiled kernels for the Newton step's hot loops, with the torch code as their fallback and reference.
 
 A time step of the section 4 scene (5376 points, 768 elements of 12 control points) builds the exact
-Hessian three or four times and re-parametrizes once.  In torch each of these is a few dozen batched
-passes over tensors of a million numbers, bound by the passes, not by the arithmetic; ``kernels.c``
+Hessian three or four times, re-parametrizes once and evaluates the energy and its gradient seven or
+eight times.  In torch each of these is a few dozen batched passes over tensors of up to a million
+numbers, bound by the passes, not by the arithmetic; ``kernels.c``
 beside this file does the same sums in loops over one point or one element at a time, the
 accumulators in registers (benchmarks/README.md, section newton, has the times):
 
@@ -13,7 +14,10 @@ accumulators in registers (benchmarks/README.md, section newton, has the times):
 * :func:`reparametrize_element_matrices`: the re-parametrization's exact Hessian, element by element
   (simulation.remesh.Reparametrizer.exact_preconditioner, metric target);
 * :func:`reparametrize_objective`: the re-parametrization's regularity and shape terms with their
-  gradient in (r, r_1, r_2) (simulation.remesh.local_objective), for its L-BFGS iterations.
+  gradient in (r, r_1, r_2) (simulation.remesh.local_objective), for its L-BFGS iterations;
+* :func:`surface_fields` and :func:`surface_fields_vjp`: the pointwise surface fields (normal, metric,
+  area element, second form, curvatures) and their backward pass, for every energy + gradient
+  (geometry.fused, called by geometry.surface.geometry_from_derivatives).
 
 At the first use in a process the C file is compiled with the system's C compiler
 (``$CC``, else ``cc``) into a shared library under the cache folder (``$TORCHMEMBRANE_CACHE``,
@@ -142,6 +146,10 @@ def library():
                     objective = lib.reparametrize_objective
                     objective.restype = ctypes.c_double
                     objective.argtypes = [ctypes.c_int64] + [ctypes.c_void_p] * 8 + [ctypes.c_double, ctypes.c_void_p]
+                    for name, pointers in (("surface_fields", 9), ("surface_fields_vjp", 10)):
+                        fn = getattr(lib, name)
+                        fn.restype = ctypes.c_int
+                        fn.argtypes = [ctypes.c_int64] * 2 + [ctypes.c_void_p] * pointers
                     _state["lib"] = lib
                 except (OSError, RuntimeError) as err:
                     _state["reason"] = f"the kernel did not build: {err}"
@@ -300,5 +308,40 @@ def reparametrize_element_matrices(phi: torch.Tensor, derivs: torch.Tensor, g0: 
     return out
 
 
+def surface_fields(derivs: torch.Tensor):
+    """The pointwise surface fields of D (k, N, 3), k = 3 or 6, by the kernel, or None where it does not apply.
+
+    Returns (normals (N, 3), metric (N, 2, 2), area element (N,)) and for k = 6 also (second form (N, 2, 2),
+    H, K, k1, k2 (N,)), the same as geometry.surface.geometry_from_derivatives computes in torch.
+    """
+    lib = _library_for(derivs)
+    if lib is None:
+        return None
+    derivs = derivs.detach().contiguous()
+    k, n = derivs.shape[0], derivs.shape[1]
+    out = [derivs.new_empty(n, 3), derivs.new_empty(n, 2, 2), derivs.new_empty(n)]
+    if k == 6:
+        out += [derivs.new_empty(n, 2, 2)] + [derivs.new_empty(n) for _ in range(4)]
+    pointers = [t.data_ptr() for t in out] + [None] * (9 - len(out))
+    lib.surface_fields(n, k, derivs.data_ptr(), *pointers)
+    return tuple(out)
+
+
+def surface_fields_vjp(derivs: torch.Tensor, cotangents) -> torch.Tensor:
+    """dL/dD (k, N, 3) from the cotangents of :func:`surface_fields`' outputs (in its order) by the kernel.
+
+    A cotangent may be None (zero).  The position slot's row is zero (r passes to the geometry unchanged;
+    its cotangent is added by the caller).
+    """
+    lib = library()
+    derivs = derivs.detach().contiguous()
+    k, n = derivs.shape[0], derivs.shape[1]
+    cotangents = [None if g is None else g.contiguous() for g in cotangents]
+    out = derivs.new_zeros(k, n, 3)
+    pointers = [None if g is None else g.data_ptr() for g in cotangents] + [None] * (8 - len(cotangents))
+    lib.surface_fields_vjp(n, k, derivs.data_ptr(), *pointers, out.data_ptr())
+    return out
+
+
 __all__ = ["applies", "cache_dir", "enabled", "library", "reparametrize_element_matrices", "reparametrize_objective",
-           "status", "structured_element_matrices", "surface_blocks"]
+           "status", "structured_element_matrices", "surface_blocks", "surface_fields", "surface_fields_vjp"]

@@ -18,7 +18,7 @@ def full_derivs(seed=3, second_order=True):
     """(k, N, 3) D with its affine part on a perturbed sheet, k = 6 or 3."""
     mem = perturbed_membrane(5, 5, amplitude=2.0, seed=seed)
     d = mem.derivatives(second_order).detach()
-    return d + mem._affine_offset(d, mem.basis.params[:, 0])
+    return mem._with_affine(d, mem.basis.params[:, 0])
 
 
 def random_derivs(k, n=7, seed=0):

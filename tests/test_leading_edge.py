@@ -138,7 +138,7 @@ def test_the_band_terms_closed_form_blocks_equal_autograd_through_the_geometry(t
     mem = band_membrane()
     basis = mem.basis
     with torch.no_grad():
-        full = torch.stack(mem._with_affine(mem.derivatives(), basis.params[:, 0]))  # (6, N, 3)
+        full = mem._with_affine(mem.derivatives(), basis.params[:, 0])  # (6, N, 3)
     s, w = basis.params, basis.param_weights
     inside = term.support(s)
     assert 0 < int(inside.sum()) < s.shape[0]

@@ -18,7 +18,7 @@ has_compiler = pytest.mark.skipif(native._compiler() is None, reason="no C compi
 def sheet(seed=4):
     mem = perturbed_membrane(5, 5, amplitude=2.0, seed=seed)
     order, phi, index = element_points(mem.basis)
-    derivs = torch.stack(mem._with_affine(mem.derivatives(), mem.basis.params[:, 0])).detach()[:, order]
+    derivs = mem._with_affine(mem.derivatives(), mem.basis.params[:, 0]).detach()[:, order]
     return mem, order, phi, index, derivs
 
 

@@ -27,7 +27,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def full_derivatives(mem):
     with torch.no_grad():
-        return torch.stack(mem._with_affine(mem.derivatives(), mem.basis.params[:, 0]))
+        return mem._with_affine(mem.derivatives(), mem.basis.params[:, 0])
 
 
 def test_closed_form_bending_blocks_equal_the_autograd_ones():

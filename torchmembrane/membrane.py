@@ -116,7 +116,6 @@ class Membrane(nn.Module):
         #: the fixed basis (non-persistent buffers: follows .to(), in no state dict)
         self.basis = Basis(self.grid, self.rule, dtype=dtype, device=self.control_points.device, backend=backend)
         self._line_cache: dict = {}
-        self._offset_cache: dict = {}  # (k, dtype, device) -> (the params it was built from, the offset)
 
     # ------------------------------------------------------------------ basics
     @property
@@ -175,21 +174,13 @@ class Membrane(nn.Module):
         """
         return self.basis.derivatives(self.periodic_part(), second_order)
 
-    def _with_affine(self, derivs: torch.Tensor, s1: torch.Tensor):
-        """Add (s1, 0, 0) to r and e_x to r_1: the six (or three) (M, 3) tensors."""
-        r, r1, *rest = derivs.unbind(0)
-        zeros = torch.zeros_like(s1)
-        r = r + torch.stack([s1, zeros, zeros], dim=-1)
-        r1 = r1 + torch.tensor([1.0, 0.0, 0.0], dtype=r1.dtype, device=r1.device)
-        return (r, r1, *rest)
-
     @staticmethod
-    def _affine_offset(derivs: torch.Tensor, s1: torch.Tensor) -> torch.Tensor:
-        """(k, M, 3) what :meth:`_with_affine` adds, as one tensor: (s1, 0, 0) in slot 0, e_x in slot 1."""
+    def _with_affine(derivs: torch.Tensor, s1: torch.Tensor) -> torch.Tensor:
+        """(k, M, 3) r and its derivatives from the periodic part D (k, M, 3): (s1, 0, 0) added to r, e_x to r_1."""
         offset = torch.zeros(derivs.shape, dtype=derivs.dtype, device=derivs.device)
         offset[0, :, 0] = s1
         offset[1, :, 0] = 1.0
-        return offset
+        return derivs + offset
 
     def forward(self, second_order: bool = True) -> Geometry:
         """Geometry at the quadrature points (N of them, ordered orientation, point, cell).
@@ -205,12 +196,8 @@ class Membrane(nn.Module):
         ``forward()`` is ``geometry_from_periodic(D)`` with D from the basis products; the
         solver's preconditioner differentiates the local energy terms with respect to D.
         """
-        key = (derivs.shape[0], derivs.dtype, derivs.device)
-        params, offset = self._offset_cache.get(key, (None, None))
-        if params is not self.basis.params:  # built once for the quadrature points (rebuilt if they are replaced)
-            params, offset = self.basis.params, self._affine_offset(derivs, self.basis.params[:, 0])
-            self._offset_cache[key] = (params, offset)
-        return geometry_from_derivatives(derivs + offset, params, self.basis.param_weights)
+        return geometry_from_derivatives(self._with_affine(derivs, self.basis.params[:, 0]), self.basis.params,
+                                         self.basis.param_weights)
 
     def evaluate(self, s: torch.Tensor | np.ndarray, param_weights: torch.Tensor | None = None) -> Geometry:
         """Geometry at arbitrary parameter points s (M, 2); s1 may lie outside [0, L1).
@@ -252,7 +239,7 @@ class Membrane(nn.Module):
         s = points.params
         if param_weights is None:
             param_weights = torch.ones_like(s[:, 0])
-        return geometry_from_derivatives(derivs + self._affine_offset(derivs, s[:, 0]), s, param_weights)
+        return geometry_from_derivatives(self._with_affine(derivs, s[:, 0]), s, param_weights)
 
     # ------------------------------------------------------------------ lines
     def line(self, c: float, points_per_cell: int = 4) -> LineSamples:

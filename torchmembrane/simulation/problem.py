@@ -364,7 +364,7 @@ class QuasistaticProblem(nn.Module):
         if self._local or densities:
             with torch.no_grad():
                 derivs = mem.derivatives()
-                full = torch.stack(mem._with_affine(derivs, basis.params[:, 0]))  # D with r = (s1, 0, 0) + ...
+                full = mem._with_affine(derivs, basis.params[:, 0])  # D with r = (s1, 0, 0) + ...
             # closed-form blocks (optim.closed_form) for a term with a ``bending_modulus`` and for a
             # density g(J) w of the area element alone (``area_element_derivatives``: g', g''), in one
             # pass; autograd blocks for the rest.  Computed in element order (optim.hessian.element_points).

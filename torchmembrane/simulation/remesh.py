@@ -224,7 +224,7 @@ class Reparametrizer(nn.Module):
         pass (optim.native.reparametrize_element_matrices; equal to round-off), else the torch code below.
         """
         basis = membrane.basis
-        full = torch.stack(membrane._with_affine(membrane.derivatives(second_order=False), basis.params[:, 0]))
+        full = membrane._with_affine(membrane.derivatives(second_order=False), basis.params[:, 0])
         order, phi, index = element_points(basis)
         p = basis.points_per_triangle
         m = offset_matrix(old) if offset is None else offset  # (N, 3, 3)

@@ -17,7 +17,10 @@ Two tables from one run:
 2. one energy + gradient of the solve (the issue's goal: 1.5 ms at the section 4 size), at the state
    the last method's run ends in, with the compiled kernels and without them (interleaved, medians), and
    where its time goes: the basis products, the surface fields (geometry.fused), the boundary and contact
-   samples the terms read, the terms themselves, the backward pass;
+   samples the terms read, the terms themselves, the backward pass; and beside it the floor under the
+   goal, what any energy + gradient of this discretization pays before its terms (the basis products
+   both ways, the surface-field kernels alone, one empty backward pass) and what one torch operation in
+   the graph costs;
 3. scaling: the time of one Newton step (relaxation, then one 0.1 s step) against the
    number of unknowns.
 
@@ -147,6 +150,7 @@ def main(argv=None) -> None:
 
     if not args.no_evaluation:
         evaluation_table(sim.problem, native)
+        floor_table(sim.problem, native)
     if args.no_scaling:
         return
     print("\nOne Newton step (the 0.1 s step after the relaxation) against resolution:\n")
@@ -231,6 +235,91 @@ def evaluation_table(problem, native, repeat: int = 40) -> None:
     back_on = med[("energy + gradient", "on")] - med[("forward", "on")]
     back_off = med[("energy + gradient", "off")] - med[("forward", "off")]
     print(f"| backward (the difference) | {back_on:.2f} | {back_off:.2f} | {back_on / back_off:.2f} |")
+
+
+def floor_table(problem, native, repeat: int = 40) -> None:
+    """What one energy + gradient of ``problem``'s discretization costs before any term (medians, ms).
+
+    Each row is timed alone, in this process: the basis products forward and backward (torch's gather,
+    batched product and scatter), the surface-field kernels called directly (no autograd around them),
+    autograd's fixed cost for one backward pass, and a chain of multiplications of (N,) tensors forward
+    and backward (so the cost of one operation in a graph); beside them the number of autograd nodes in
+    one energy's graph, each of which is at least one such operation each way.
+    """
+    import statistics
+    import time
+
+    import torch
+
+    mem = problem.membrane
+    y = mem.periodic_part().detach()
+    n = mem.num_points
+    cotangent = torch.ones(6, n, 3, dtype=y.dtype)
+
+    def products():
+        leaf = y.clone().requires_grad_()
+        mem.basis.derivatives(leaf).backward(cotangent)
+
+    derivs = mem.derivatives().detach()
+    derivs = mem._with_affine(derivs, mem.basis.params[:, 0])
+    ones = torch.ones(n, dtype=y.dtype)
+    field_cotangents = [torch.ones(n, 3, dtype=y.dtype), None, ones, None, ones, None, None, None]
+
+    def kernels():
+        native.surface_fields(derivs)
+        native.surface_fields_vjp(derivs, field_cotangents)
+
+    one = torch.ones(1, dtype=y.dtype, requires_grad=True)
+
+    def backward_call():
+        (one * 1.0).sum().backward()
+
+    a = torch.rand(n, dtype=y.dtype, requires_grad=True)
+    chain = 20
+
+    def operations():
+        x = a
+        for _ in range(chain):
+            x = x * a
+        x.backward(ones)
+
+    rows = {"basis products, forward + backward": products}
+    if native.library() is not None:
+        rows["surface-field kernels alone, forward + backward"] = kernels
+    rows.update({"one empty backward pass (autograd's fixed cost)": backward_call,
+                 f"{chain} multiplications of (N,) tensors, forward + backward": operations})
+    times = {name: [] for name in rows}
+    for _ in range(repeat):
+        for name, fn in rows.items():
+            start = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - start)
+    med = {name: 1e3 * statistics.median(v[2:]) for name, v in times.items()}
+    problem.membrane.zero_grad(set_to_none=True)
+    total, _ = problem()
+    nodes, stack = set(), [total.grad_fn]
+    while stack:
+        node = stack.pop()
+        if node is not None and node not in nodes:
+            nodes.add(node)
+            stack.extend(next_node for next_node, _ in node.next_functions)
+    counted = {"SurfaceFieldsBackward", "PointProductBackward", "BmmBackward0", "IndexSelectBackward0",
+               "AccumulateGrad"}  # the products' and the kernels' own nodes, timed in the rows above
+    others = sum(type(node).__name__ not in counted for node in nodes)
+    print(f"\nThe floor under the goal ({n} points; goal 1.5 ms): each part timed alone, median of "
+          f"{repeat - 2} (ms); one energy's graph has {len(nodes)} autograd nodes, {others} of them outside the "
+          f"products and the kernels:\n")
+    print("| part | ms |")
+    print("|---|---|")
+    for name, value in med.items():
+        print(f"| {name} | {value:.3f} |")
+    per_op = (med[f"{chain} multiplications of (N,) tensors, forward + backward"]
+              - med["one empty backward pass (autograd's fixed cost)"]) / chain
+    fixed = sum(v for k, v in med.items() if "multiplications" not in k)
+    print(f"| one operation in the graph, forward + backward (the row above less the empty pass, / {chain}) "
+          f"| {per_op:.3f} |")
+    print(f"| the products, the kernels and the empty pass together | {fixed:.3f} |")
+    print(f"| and one operation for each other node ({others}) | {fixed + others * per_op:.3f} |")
 
 
 if __name__ == "__main__":

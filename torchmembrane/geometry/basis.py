@@ -35,6 +35,7 @@ import torch
 from torch import nn
 
 from . import boxspline
+from .fused import point_product
 from .quadrature import Quadrature, local_points
 
 #: the smallest valid grid: two distinct control columns per period, one row of cells
@@ -345,7 +346,8 @@ class Basis(nn.Module):
         if self.matrix is not None:
             return _SparseProduct.apply(self.matrix, self.matrix_t, y).reshape(6, n, 3)[:k]
         e, p = self.num_cells, self.points_per_triangle
-        g = y[self.index].reshape(2, 12, 3 * e)  # (2, 12, 3 E_c)
+        # index_select, not y[index]: its backward (index_add_) costs half the scatter of advanced indexing
+        g = y.index_select(0, self.index.reshape(-1)).reshape(2, 12, 3 * e)  # (2, 12, 3 E_c)
         out = torch.matmul(self.phi[:, : k * p], g)  # (2, k P, 3 E_c)
         return out.reshape(2, k, -1, e, 3).transpose(0, 1).reshape(k, n, 3)
 
@@ -362,4 +364,4 @@ class Basis(nn.Module):
         Args:
             y: (C, 3) periodic coefficients; points: the basis at M points.
         """
-        return torch.einsum("dmk,mkc->dmc", points.phi, y[points.index])  # (6, M, 3)
+        return point_product(points.phi, points.index, y)  # (6, M, 3); compiled where it applies (geometry.fused)

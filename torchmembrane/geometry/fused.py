@@ -1,4 +1,4 @@
-"""The pointwise surface fields in one compiled pass each way (optim.native's ``surface_fields``).
+"""The pointwise surface fields, and the basis at sample points, in one compiled pass each way (optim.native).
 
 geometry.surface.geometry_from_derivatives builds n, the metric, J, the second form, H, K, k1 and k2
 from D = (r, r_1, r_2[, r_11, r_12, r_22]) in some thirty batched torch operations, and the backward
@@ -10,6 +10,11 @@ Where the kernel does not apply (not the CPU, not float64, ``TORCHMEMBRANE_NATIV
 :func:`surface_fields` returns None and the torch code runs.  A second derivative through the fields
 (``create_graph``: the autograd blocks of optim.hessian, the implicit gradient) takes the backward pass
 through the torch formulas again, recomputed from the saved D, so it is differentiable like the torch code.
+
+:class:`PointProduct` does the same for the basis at a few sample points (geometry.basis.Basis.evaluate: the
+rear boundary's 128 points, the contacts): D = Phi Y forward and Phi^T dL/dD, scattered onto the control
+points, backward, where torch's gather, batched product and scatter-add cost some hundred microseconds
+for a few thousand multiplications.  The forward pass is the batched product's to the bit.
 """
 from __future__ import annotations
 
@@ -99,3 +104,41 @@ def surface_fields(derivs) -> tuple[torch.Tensor, ...] | None:
     if not native.applies(derivs) or native.library() is None:
         return None
     return SurfaceFields.apply(derivs)
+
+
+def _torch_point_product(phi: torch.Tensor, index: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """(k, M, 3) D[q, i] = sum_j phi[q, i, j] Y[index[i, j]] in torch (the reference and the fallback)."""
+    return torch.einsum("dmk,mkc->dmc", phi, y[index])
+
+
+class PointProduct(torch.autograd.Function):
+    """Y (C, 3) -> D (k, M, 3) = Phi Y at M sample points (phi (k, M, 12), index (M, 12)), both ways by the kernel.
+
+    Differentiates in Y only: phi and index are constants (see :func:`point_product`)."""
+
+    @staticmethod
+    def forward(ctx, y: torch.Tensor, phi: torch.Tensor, index: torch.Tensor):
+        ctx.save_for_backward(y, phi, index)
+        return native.point_product(phi, index, y)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        y, phi, index = ctx.saved_tensors
+        if torch.is_grad_enabled() or not _plain(grad):  # a second derivative, or batched cotangents
+            with torch.enable_grad():
+                leaf = y.detach().requires_grad_(True)
+                (out,) = torch.autograd.grad(_torch_point_product(phi, index, leaf), leaf, grad,
+                                             create_graph=torch.is_grad_enabled())
+            return out, None, None
+        return native.point_product_vjp(phi, index, grad, y.shape[0]), None, None
+
+
+def point_product(phi: torch.Tensor, index: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """(k, M, 3) D = Phi Y at sample points: by the kernel where it applies, else in torch.
+
+    The kernel differentiates in Y alone, so a basis that carries a gradient (the implicit gradient's
+    contacts move in s: implicit.contacts.shifted_basis) takes the torch product."""
+    if not phi.requires_grad and native.applies(phi, y) and index.dtype == torch.int64 \
+            and index.device.type == "cpu" and native.library() is not None:
+        return PointProduct.apply(y, phi, index)
+    return _torch_point_product(phi, index, y)

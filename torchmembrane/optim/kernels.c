@@ -7,6 +7,7 @@
  *   reparametrize_objective         the re-parametrization's local terms and gradient (simulation.remesh)
  *   reparametrize_element_matrices  its exact Hessian's element matrices (simulation.remesh)
  *   surface_fields, _vjp            the pointwise surface fields and their backward pass (geometry.fused)
+ *   point_product, _vjp             the basis at sample points and its transpose (geometry.fused)
  *
  * ---------------------------------------------------------------------------------------------------------
  * The element matrices of structured point Hessians.  Per element of P points with twelve control points,
@@ -538,5 +539,49 @@ int surface_fields_vjp(int64_t n, int64_t k, const double *restrict d, const dou
             o2[a] = gf * t1[a] + 2.0 * gg * t2[a] + x2[a];
         }
     }
+    return 0;
+}
+
+/* ---------------------------------------------------------------------------------------------------------
+ * The basis at M sample points (boundary lines, contact points) and its transpose:
+ *
+ *     D[q, i] = sum_{j < 12} phi[q, i, j] Y[index[i, j]]            q < k of the six quantities, i < m,
+ *     dL/dY[c] += sum_{(i, j): index[i, j] = c} sum_{q < k} phi[q, i, j] dL/dD[q, i],
+ *
+ * with phi (k, m, 12), index (m, 12), Y (C, 3), D (k, m, 3); the backward pass adds into gy (C, 3).  The sums
+ * over j run in ascending order, as torch's batched product does, so the forward pass is the same to the bit.
+ */
+int point_product(int64_t m, int64_t k, const double *restrict phi, const int64_t *restrict index,
+                  const double *restrict y, double *restrict d)
+{
+    for (int64_t i = 0; i < m; ++i) {
+        double local[K][3];
+        for (int j = 0; j < K; ++j)
+            memcpy(local[j], y + 3 * index[K * i + j], sizeof local[j]);
+        for (int64_t q = 0; q < k; ++q) {
+            const double *w = phi + (q * m + i) * K;
+            double a0 = 0.0, a1 = 0.0, a2 = 0.0;
+            for (int j = 0; j < K; ++j)
+                a0 += w[j] * local[j][0], a1 += w[j] * local[j][1], a2 += w[j] * local[j][2];
+            double *out = d + (q * m + i) * 3;
+            out[0] = a0, out[1] = a1, out[2] = a2;
+        }
+    }
+    return 0;
+}
+
+int point_product_vjp(int64_t m, int64_t k, const double *restrict phi, const int64_t *restrict index,
+                      const double *restrict g, double *restrict gy)
+{
+    for (int64_t i = 0; i < m; ++i)
+        for (int j = 0; j < K; ++j) {
+            double a0 = 0.0, a1 = 0.0, a2 = 0.0;
+            for (int64_t q = 0; q < k; ++q) {
+                const double w = phi[(q * m + i) * K + j], *gq = g + (q * m + i) * 3;
+                a0 += w * gq[0], a1 += w * gq[1], a2 += w * gq[2];
+            }
+            double *out = gy + 3 * index[K * i + j];
+            out[0] += a0, out[1] += a1, out[2] += a2;
+        }
     return 0;
 }

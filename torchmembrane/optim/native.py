@@ -17,7 +17,10 @@ accumulators in registers (benchmarks/README.md, section newton, has the times):
   gradient in (r, r_1, r_2) (simulation.remesh.local_objective), for its L-BFGS iterations;
 * :func:`surface_fields` and :func:`surface_fields_vjp`: the pointwise surface fields (normal, metric,
   area element, second form, curvatures) and their backward pass, for every energy + gradient
-  (geometry.fused, called by geometry.surface.geometry_from_derivatives).
+  (geometry.fused, called by geometry.surface.geometry_from_derivatives);
+* :func:`point_product` and :func:`point_product_vjp`: the basis at a few sample points (the rear boundary's
+  128, the contacts) and its transpose, where torch's gather, batched product and scatter cost some
+  hundred microseconds for a few thousand multiplications (geometry.fused, called by geometry.basis.Basis.evaluate).
 
 At the first use in a process the C file is compiled with the system's C compiler
 (``$CC``, else ``cc``) into a shared library under the cache folder (``$TORCHMEMBRANE_CACHE``,
@@ -150,6 +153,10 @@ def library():
                         fn = getattr(lib, name)
                         fn.restype = ctypes.c_int
                         fn.argtypes = [ctypes.c_int64] * 2 + [ctypes.c_void_p] * pointers
+                    for name in ("point_product", "point_product_vjp"):
+                        fn = getattr(lib, name)
+                        fn.restype = ctypes.c_int
+                        fn.argtypes = [ctypes.c_int64] * 2 + [ctypes.c_void_p] * 4
                     _state["lib"] = lib
                 except (OSError, RuntimeError) as err:
                     _state["reason"] = f"the kernel did not build: {err}"
@@ -343,5 +350,33 @@ def surface_fields_vjp(derivs: torch.Tensor, cotangents) -> torch.Tensor:
     return out
 
 
-__all__ = ["applies", "cache_dir", "enabled", "library", "reparametrize_element_matrices", "reparametrize_objective",
-           "status", "structured_element_matrices", "surface_blocks", "surface_fields", "surface_fields_vjp"]
+def point_product(phi: torch.Tensor, index: torch.Tensor, y: torch.Tensor) -> torch.Tensor | None:
+    """(k, M, 3) D[q, i] = sum_j phi[q, i, j] Y[index[i, j]] by the kernel, or None where it does not apply.
+
+    Args:
+        phi: (k, M, 12) basis quantities at M points; index: (M, 12) int64 rows of y, on the CPU and in
+            range (the kernel does not check them); y: (C, 3).
+    """
+    lib = _library_for(phi, y)
+    if lib is None:
+        return None
+    phi, index, y = phi.contiguous(), index.contiguous(), y.detach().contiguous()
+    k, m = phi.shape[0], phi.shape[1]
+    out = y.new_empty(k, m, 3)
+    lib.point_product(m, k, phi.data_ptr(), index.data_ptr(), y.data_ptr(), out.data_ptr())
+    return out
+
+
+def point_product_vjp(phi: torch.Tensor, index: torch.Tensor, cotangent: torch.Tensor, num_rows: int) -> torch.Tensor:
+    """(num_rows, 3) dL/dY from the cotangent (k, M, 3) of :func:`point_product`'s D, by the kernel."""
+    lib = library()
+    phi, index, cotangent = phi.contiguous(), index.contiguous(), cotangent.contiguous()
+    k, m = phi.shape[0], phi.shape[1]
+    out = cotangent.new_zeros(num_rows, 3)
+    lib.point_product_vjp(m, k, phi.data_ptr(), index.data_ptr(), cotangent.data_ptr(), out.data_ptr())
+    return out
+
+
+__all__ = ["applies", "cache_dir", "enabled", "library", "point_product", "point_product_vjp",
+           "reparametrize_element_matrices", "reparametrize_objective", "status", "structured_element_matrices",
+           "surface_blocks", "surface_fields", "surface_fields_vjp"]

@@ -275,12 +275,13 @@ def floor_table(problem, native, repeat: int = 40) -> None:
         (one * 1.0).sum().backward()
 
     a = torch.rand(n, dtype=y.dtype, requires_grad=True)
+    b = torch.rand(n, dtype=y.dtype)
     chain = 20
 
-    def operations():
+    def operations():  # one multiplication forward and one backward per node, as most nodes here take
         x = a
         for _ in range(chain):
-            x = x * a
+            x = x * b
         x.backward(ones)
 
     rows = {"basis products, forward + backward": products}
@@ -319,7 +320,7 @@ def floor_table(problem, native, repeat: int = 40) -> None:
     print(f"| one operation in the graph, forward + backward (the row above less the empty pass, / {chain}) "
           f"| {per_op:.3f} |")
     print(f"| the products, the kernels and the empty pass together | {fixed:.3f} |")
-    print(f"| and one operation for each other node ({others}) | {fixed + others * per_op:.3f} |")
+    print(f"| estimate: those and one operation for each other node ({others}) | {fixed + others * per_op:.3f} |")
 
 
 if __name__ == "__main__":

@@ -251,10 +251,12 @@ def floor_table(problem, native, repeat: int = 40) -> None:
 
     import torch
 
+    from torchmembrane.testing import autograd_nodes
+
     mem = problem.membrane
     y = mem.periodic_part().detach()
     n = mem.num_points
-    cotangent = torch.ones(6, n, 3, dtype=y.dtype)
+    cotangent = y.new_ones(6, n, 3)
 
     def products():
         leaf = y.clone().requires_grad_()
@@ -262,20 +264,20 @@ def floor_table(problem, native, repeat: int = 40) -> None:
 
     derivs = mem.derivatives().detach()
     derivs = mem._with_affine(derivs, mem.basis.params[:, 0])
-    ones = torch.ones(n, dtype=y.dtype)
-    field_cotangents = [torch.ones(n, 3, dtype=y.dtype), None, ones, None, ones, None, None, None]
+    ones = y.new_ones(n)
+    field_cotangents = [y.new_ones(n, 3), None, ones, None, ones, None, None, None]
 
     def kernels():
         native.surface_fields(derivs)
         native.surface_fields_vjp(derivs, field_cotangents)
 
-    one = torch.ones(1, dtype=y.dtype, requires_grad=True)
+    one = y.new_ones(1).requires_grad_()
 
     def backward_call():
         (one * 1.0).sum().backward()
 
-    a = torch.rand(n, dtype=y.dtype, requires_grad=True)
-    b = torch.rand(n, dtype=y.dtype)
+    a = torch.rand(n, dtype=y.dtype, device=y.device, requires_grad=True)
+    b = torch.rand(n, dtype=y.dtype, device=y.device)
     chain = 20
 
     def operations():  # one multiplication forward and one backward per node, as most nodes here take
@@ -297,13 +299,7 @@ def floor_table(problem, native, repeat: int = 40) -> None:
             times[name].append(time.perf_counter() - start)
     med = {name: 1e3 * statistics.median(v[2:]) for name, v in times.items()}
     problem.membrane.zero_grad(set_to_none=True)
-    total, _ = problem()
-    nodes, stack = set(), [total.grad_fn]
-    while stack:
-        node = stack.pop()
-        if node is not None and node not in nodes:
-            nodes.add(node)
-            stack.extend(next_node for next_node, _ in node.next_functions)
+    nodes = autograd_nodes(problem()[0])
     counted = {"SurfaceFieldsBackward", "PointProductBackward", "BmmBackward0", "IndexSelectBackward0",
                "AccumulateGrad"}  # the products' and the kernels' own nodes, timed in the rows above
     others = sum(type(node).__name__ not in counted for node in nodes)

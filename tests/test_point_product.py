@@ -8,7 +8,7 @@ from torchmembrane.energies import RearBoundary
 from torchmembrane.energies.base import EnergyInputs
 from torchmembrane.geometry import fused
 from torchmembrane.optim import native
-from torchmembrane.testing import perturbed_membrane
+from torchmembrane.testing import autograd_nodes, perturbed_membrane
 
 has_compiler = pytest.mark.skipif(native._compiler() is None, reason="no C compiler on this machine")
 
@@ -78,16 +78,7 @@ def test_batched_cotangents_take_the_torch_product(fresh):
 
 
 def _in_graph(tensor: torch.Tensor, name: str) -> bool:
-    seen, stack = set(), [tensor.grad_fn]
-    while stack:
-        node = stack.pop()
-        if node is None or node in seen:
-            continue
-        seen.add(node)
-        if type(node).__name__ == name:
-            return True
-        stack.extend(next_node for next_node, _ in node.next_functions)
-    return False
+    return any(type(node).__name__ == name for node in autograd_nodes(tensor))
 
 
 @has_compiler

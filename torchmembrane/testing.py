@@ -48,6 +48,17 @@ def gradcheck_energy(membrane: Membrane, energy: Callable[[Membrane], torch.Tens
     return torch.autograd.gradcheck(fn, (x0,), **kwargs)
 
 
+def autograd_nodes(tensor: torch.Tensor) -> set:
+    """Every autograd node of ``tensor``'s graph (its grad_fn and all it reaches); empty for a leaf."""
+    nodes, stack = set(), [tensor.grad_fn]
+    while stack:
+        node = stack.pop()
+        if node is not None and node not in nodes:
+            nodes.add(node)
+            stack.extend(next_node for next_node, _ in node.next_functions)
+    return nodes
+
+
 def rotate_about_x(points: torch.Tensor, angle: float) -> torch.Tensor:
     """Rotate (..., 3) points about the x axis (keeps the x-periodic shift)."""
     c, s = math.cos(angle), math.sin(angle)

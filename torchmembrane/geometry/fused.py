@@ -124,11 +124,12 @@ class PointProduct(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad: torch.Tensor):
         y, phi, index = ctx.saved_tensors
-        if torch.is_grad_enabled() or not _plain(grad):  # a second derivative, or batched cotangents
+        create_graph = torch.is_grad_enabled()  # a second derivative: differentiable in the cotangent
+        if create_graph or not _plain(grad):  # or batched cotangents, which the kernel cannot read
             with torch.enable_grad():
-                leaf = y.detach().requires_grad_(True)
+                leaf = y.detach().requires_grad_(True)  # D is linear in Y: its gradient is grad's alone
                 (out,) = torch.autograd.grad(_torch_point_product(phi, index, leaf), leaf, grad,
-                                             create_graph=torch.is_grad_enabled())
+                                             create_graph=create_graph)
             return out, None, None
         return native.point_product_vjp(phi, index, grad, y.shape[0]), None, None
 
